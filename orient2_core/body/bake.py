@@ -20,6 +20,12 @@ position; off (or a skeleton without two legs to find feet on), the root stays a
 holding an external position stream for a body point (a ``position`` record, e.g. a camera tracker) anchors the
 root's horizontal path to it (``reference``, on by default; :func:`orient2_core.body.root_motion.fuse_reference`:
 the stream's latency estimated, its noise averaged, dropouts bridged), the fit in :attr:`Bake.reference`.
+
+Stay aligned (``align``, off by default): the body-model heading correction of
+:class:`orient2_core.body.align.StayAligned` (the knees' hinge constraint) is run over the resampled device
+orientations before posing, causally in output-time order, one filter per calibration; the corrections applied are
+kept in :attr:`Bake.heading_corrections`. Off by default: on the drift bench it splits a disturbed segment's error
+with its sound neighbour rather than removing it (``bench/drift.py``).
 """
 
 from __future__ import annotations
@@ -32,6 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from orient2_core.body.align import AlignParams, StayAligned
 from orient2_core.body.mapping import Mapping, suggest_mapping
 from orient2_core.body.root_motion import (
     ReferenceFit,
@@ -68,6 +75,9 @@ class Bake:
     contacts: NDArray[np.bool_] | None = None
     #: the external reference point's fit when the take holds a position stream and it was fused
     reference: ReferenceFit | None = None
+    #: (F, D) heading corrections (rad) stay-aligned applied per frame and device of the first calibration's
+    #: mapping (None when it was off)
+    heading_corrections: NDArray[np.float64] | None = None
 
     @property
     def held_fraction(self) -> float:
@@ -192,13 +202,15 @@ def heading_calibration(take: Take, skeleton: Skeleton, mapping: Mapping, stance
 def bake(take: Take, *, fps: float | None = None, times_s: ArrayLike | None = None, skeleton: Skeleton | None = None,
          mapping: Mapping | None = None, calibration: Calibration | None = None, recalibrate: bool = False,
          stance: tuple | None = None, heading_rad: float | None = None, max_gap_s: float | None = None,
-         root_motion: bool | RootMotionParams = True, reference: bool = True) -> Bake:
+         root_motion: bool | RootMotionParams = True, reference: bool = True,
+         align: bool | AlignParams = False) -> Bake:
     """Bake ``take`` into an animation (see the module docstring). ``mapping`` or ``recalibrate`` re-calibrate from
     the take's stance window (with the take's mapping, else the suggested 15-device layout, when no mapping),
     against ``stance`` (:func:`orient2_core.body.stance.stance_pose`) and ``heading_rad``; both default to those of the
     take's first calibration (the same subject in the same stance), else the rest pose and 0 (facing north).
     ``root_motion``: True (default thresholds), :class:`RootMotionParams`, or False (the root stays put).
-    ``reference``: fuse the take's external position stream (a tracked body point), if it holds one."""
+    ``reference``: fuse the take's external position stream (a tracked body point), if it holds one.
+    ``align``: True (default constants) or :class:`AlignParams` runs the stay-aligned heading correction."""
     skeleton = skeleton or take.skeleton
     if skeleton is None:
         raise TakeError("the take holds no skeleton; give one", path=take.path)
@@ -225,6 +237,7 @@ def bake(take: Take, *, fps: float | None = None, times_s: ArrayLike | None = No
     translations = np.empty((t_out.size, n_j, 3))
     held = np.zeros((t_out.size, n_j), bool)
     quats, times = take.quats(), take.times_s()
+    corrections = None
     starts = [-np.inf if c.valid_from_s is None else c.valid_from_s for c in calibrations]
     bounds = np.searchsorted(t_out, [*starts[1:], np.inf], side="left")
     lo = 0
@@ -233,9 +246,17 @@ def bake(take: Take, *, fps: float | None = None, times_s: ArrayLike | None = No
         series = _device_series(times[:, idx], quats[:, idx], take.missing[:, idx])
         heard = np.array([ts.size > 0 for ts, _ in series])
         joints = c.mapping.joint_indices(skeleton)
+        aligner = None if align is False else StayAligned(skeleton, c, align if isinstance(align, AlignParams)
+                                                          else None)
+        if aligner is not None and corrections is None:
+            corrections = np.zeros((t_out.size, len(c.device_ids)))
         for a in range(lo, hi, _CHUNK_FRAMES):  # bounded working memory for long takes
             b = min(a + _CHUNK_FRAMES, hi)
             q, h = _evaluate(series, t_out[a:b], gap)
+            if aligner is not None:
+                q, x = aligner.correct(q, rate)
+                if x.shape[1] == corrections.shape[1]:
+                    corrections[a:b] = x
             rotations[a:b], _ = pose(skeleton, c, q, np.broadcast_to(~heard, h.shape))
             translations[a:b] = c.stance_translations
             held[a:b, joints] = h
@@ -248,7 +269,8 @@ def bake(take: Take, *, fps: float | None = None, times_s: ArrayLike | None = No
     if reference and take.positions and contacts is not None:
         fit = _fuse_reference(take, skeleton, calibrations[0], rotations, translations, t_out, root_motion,
                               contacts.any(axis=1))
-    return Bake(Animation(skeleton, rotations, translations, rate), t_out, held, calibrations, contacts, fit)
+    return Bake(Animation(skeleton, rotations, translations, rate), t_out, held, calibrations, contacts, fit,
+                corrections)
 
 
 def _fuse_reference(take: Take, skeleton: Skeleton, calibration: Calibration, rotations: NDArray[np.float64],
@@ -292,7 +314,8 @@ def bake_file(take_path: str | os.PathLike[str], out_path: str | os.PathLike[str
               order: str = "ZXY", mapping: Mapping | None = None, recalibrate: bool = False,
               meters_per_unit: float | None = None,
               progress: Callable[[str], None] | None = None,
-              root_motion: bool | RootMotionParams = True) -> tuple[Bake, str]:
+              root_motion: bool | RootMotionParams = True,
+              align: bool | AlignParams = False) -> tuple[Bake, str]:
     """Read a take, bake it, write BVH/USD by the extension of ``out_path``; returns the bake and a summary line.
     ``meters_per_unit`` for USD (None: chosen from the skeleton, ``skeleton.guess_meters_per_unit``). ``progress``
     receives a line after each stage (read, bake, write)."""
@@ -301,7 +324,7 @@ def bake_file(take_path: str | os.PathLike[str], out_path: str | os.PathLike[str
     t0 = time.perf_counter()
     take = read_take(take_path)
     say(f"read {take.n_frames} frames of {len(take.device_ids)} devices ({time.perf_counter() - t0:.1f} s)")
-    result = bake(take, fps=fps, mapping=mapping, recalibrate=recalibrate, root_motion=root_motion)
+    result = bake(take, fps=fps, mapping=mapping, recalibrate=recalibrate, root_motion=root_motion, align=align)
     anim = result.animation
     say(f"posed {anim.n_frames} frames of {len(anim.skeleton)} joints ({time.perf_counter() - t0:.1f} s)")
     write_animation(anim, out_path, order=order, meters_per_unit=meters_per_unit)
