@@ -311,12 +311,62 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     print(cap.summary.describe())
     _report_plugins(cap.summary.plugins)
     if cap.heading is not None:
-        extra = cap.heading.extra
-        print(f"heading from the second pose: {math.degrees(extra['heading_rad']):.1f} deg (fit residual "
-              f"{extra['heading_residual_deg']:.2f} deg, stillness worst {max(extra['second_spread_deg']):.2f} deg); "
-              "the take's calibration uses it")
+        _say_heading(cap.heading)
     print(f"bake it frame for frame with the clip: orient2 bake {args.out} --to OUT.bvh --fps {clip.rate_hz:g}")
     return 0
+
+
+def _say_heading(calibration: Any) -> None:
+    extra = calibration.extra
+    print(f"heading from the second pose: {math.degrees(extra['heading_rad']):.1f} deg (fit residual "
+          f"{extra['heading_residual_deg']:.2f} deg, stillness worst {max(extra['second_spread_deg']):.2f} deg); "
+          "the take's calibration uses it")
+
+
+#: ``record --heading-pose``: after the stance window the operator has this long to read the prompt and lower the
+#: arms (a reaction of ~0.5 s and an unhurried ~1 s move, with margin), s
+HEADING_MOVE_S = 2.0
+#: the start of the heading hold left out (the arms settling after the move) and its end (the subject moving on), s
+HEADING_SETTLE_S, HEADING_TAIL_S = 0.5, 0.2
+#: the shortest heading hold: its window then keeps at least 0.3 s of samples
+HEADING_MIN_S = HEADING_SETTLE_S + HEADING_TAIL_S + 0.3
+
+
+class _HeadingPose:
+    """The capture source of ``record --heading-pose``: its frames pass through unchanged, and as their capture
+    clock passes the schedule (stance window, ``HEADING_MOVE_S`` to get into the heading pose, the hold) the
+    operator's prompts are said; the capture starts after the hold. Timed, never reading stdin."""
+
+    def __init__(self, net: Any, stance_s: float, hold_s: float, say: Callable[[str], None]) -> None:
+        self._net, self._stance_s, self._hold_s, self._say = net, stance_s, hold_s, say
+        self.t0: float | None = None
+        self._cues: list[tuple[float, str]] = []
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._net, name)
+
+    def frames(self, *args: Any, **kwargs: Any) -> Any:
+        for frame in self._net.frames(*args, **kwargs):
+            t = float(frame.frame_time_s)
+            if self.t0 is None:
+                self.t0 = t
+                hold = t + self._stance_s + HEADING_MOVE_S
+                self._cues = [
+                    (t + self._stance_s + 0.05, f"heading pose: from the stance, lower both arms 60 deg towards your "
+                     f"sides within {HEADING_MOVE_S:g} s; keep the rest of the body still"),
+                    (hold, f"hold the heading pose still for {self._hold_s:g} s"),
+                    (hold + self._hold_s, "heading pose done: perform")]
+            while self._cues and t >= self._cues[0][0]:
+                self._say(self._cues.pop(0)[1])
+            yield frame
+
+    def capture_start(self, first: Any) -> float:
+        return float(first.frame_time_s) + self._stance_s + HEADING_MOVE_S + self._hold_s
+
+    def window(self) -> tuple[float, float]:
+        """The heading pose's settled window on the take's clock."""
+        hold = self.t0 + self._stance_s + HEADING_MOVE_S
+        return hold + HEADING_SETTLE_S, hold + self._hold_s - HEADING_TAIL_S
 
 
 def _cmd_record(args: argparse.Namespace) -> int:
@@ -329,6 +379,8 @@ def _cmd_record(args: argparse.Namespace) -> int:
         raise Orient2Error(f"--seconds must be positive, got {args.seconds}")
     if not args.stance > 0:
         raise Orient2Error(f"--stance must be positive, got {args.stance}")
+    if args.heading_pose is not None and not args.heading_pose >= HEADING_MIN_S:
+        raise Orient2Error(f"--heading-pose must be at least {HEADING_MIN_S:g} s, got {args.heading_pose:g}")
     anim = read_bvh(args.skeleton)
     stance = None if args.stance_frame is None else stance_pose(anim.skeleton, anim, args.stance_frame)
     plugins = vmc_plugins(args)
@@ -346,14 +398,28 @@ def _cmd_record(args: argparse.Namespace) -> int:
 
         capture = Capture(sorted(mapping.device_ids), args.rate, skeleton=anim.skeleton, mapping=mapping,
                           stance=stance, plugins=plugins, meters_per_unit=_meters_per_unit(args, anim.skeleton))
+        source = net if args.heading_pose is None else _HeadingPose(net, args.stance, args.heading_pose, prompt)
         try:
-            summary = record(net, capture, args.out, stance_s=args.stance, seconds=args.seconds,
-                             timeout_s=args.timeout, status=StatusLine(), say=prompt, overwrite=args.overwrite)
+            summary = record(source, capture, args.out, stance_s=args.stance, seconds=args.seconds,
+                             capture_start=getattr(source, "capture_start", None), timeout_s=args.timeout,
+                             status=StatusLine(), say=prompt, overwrite=args.overwrite)
         finally:
             capture.close()
     print(summary.describe())
     _report_plugins(summary.plugins)
-    return 130 if summary.interrupted and args.seconds is not None else 0
+    rc = 130 if summary.interrupted and args.seconds is not None else 0
+    if isinstance(source, _HeadingPose):
+        from orient2_core.body.bake import journal_heading
+        from orient2_core.errors import MappingError
+
+        try:
+            _say_heading(journal_heading(args.out, source.window(), skeleton=anim.skeleton, mapping=mapping,
+                                         stance=stance))
+        except MappingError as exc:  # the take is kept, calibrated from the stance alone
+            print(f"orient2: heading pose not usable: {exc}; the take keeps the stance's calibration (heading "
+                  "north)", file=sys.stderr)
+            rc = rc or 1
+    return rc
 
 
 def _warn_short_batteries(net: Any, ids: Sequence[int], planned_s: float, say: Callable[[str], None]) -> None:
@@ -709,6 +775,9 @@ def _build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stance-frame", type=_integer(0), help="stance pose = this frame of the skeleton file "
                    "(default: its rest pose)")
     p.add_argument("--rate", type=_rate_hz, default=64.0, help="TDMA frame rate, 1-1000 Hz (default 64)")
+    p.add_argument("--heading-pose", type=_positive, metavar="S", help="after the stance, lower both arms 60 deg "
+                   f"and hold that this long (at least {HEADING_MIN_S:g} s; prompted, timed): the subject's heading "
+                   "and every strap's yaw are estimated from the two poses and journalled for the bake")
     p.add_argument("--overwrite", action="store_true", help="replace an existing take")
     _add_plugin_arguments(p)
     p.set_defaults(func=_cmd_record)

@@ -48,15 +48,15 @@ from orient2_core.body.root_motion import (
     root_trajectory,
     sole_points,
 )
-from orient2_core.body.stance import Calibration, calibrate, estimate_heading, pose
-from orient2_core.body.take import Take, read_take
+from orient2_core.body.stance import Calibration, calibrate, estimate_heading, pose, second_stance, stance_pose
+from orient2_core.body.take import Take, TakeWriter, read_take
 from orient2_core.errors import MappingError, TakeError
 from orient2_core.formats.exporters import check_suffix, write_animation
 from orient2_core.model import frames, quat
 from orient2_core.model.skeleton import Animation, Skeleton
 
-__all__ = ["MAX_HEADING_RESIDUAL_DEG", "Bake", "bake", "bake_file", "heading_calibration", "output_times",
-           "stance_calibration"]
+__all__ = ["MAX_HEADING_RESIDUAL_DEG", "Bake", "bake", "bake_file", "heading_calibration", "journal_heading",
+           "output_times", "stance_calibration"]
 
 #: Output frames posed at a time: bounds the working arrays (≈ 40 MB for 21 joints) whatever the take's length.
 _CHUNK_FRAMES = 1 << 15
@@ -196,6 +196,31 @@ def heading_calibration(take: Take, skeleton: Skeleton, mapping: Mapping, stance
     spread = np.degrees(quat.angle_between(np.where(mb[..., None], mean_b, qb), mean_b[None])).max(axis=0)
     cal.extra.update({"heading_rad": psi, "heading_residual_deg": residual,
                       "second_spread_deg": [float(x) for x in spread]})
+    return cal
+
+
+def journal_heading(path: str | os.PathLike[str], window_s: tuple[float, float], *, skeleton: Skeleton | None = None,
+                    mapping: Mapping | None = None, stance: tuple | None = None) -> Calibration:
+    """Mark the heading pose's window (``heading_start``, ``heading_end``: the take's clock) in the take journal at
+    ``path`` and journal the calibration :func:`heading_calibration` estimates from it and the stance window (it
+    supersedes the stance's own, so a bake uses it). ``skeleton``/``mapping`` default to the take's, ``stance`` to
+    its first calibration's stance (else the rest pose); the heading pose is :func:`stance.second_stance` of it.
+    The marks are journalled whatever the fit says (a re-bake can try again); a bad pair of poses is the
+    :class:`MappingError` of :func:`heading_calibration`, with no calibration written."""
+    take = read_take(path)
+    skeleton = skeleton or take.skeleton
+    mapping = mapping or take.mapping
+    if skeleton is None or mapping is None:
+        raise TakeError("the take holds no skeleton and mapping to estimate a heading with", path=take.path)
+    if stance is None:
+        first = take.calibrations[0] if take.calibrations else None
+        stance = stance_pose(skeleton) if first is None else (first.stance_rotations, first.stance_translations)
+    take.marks["heading_start"], take.marks["heading_end"] = (float(t) for t in window_s)
+    with TakeWriter.reopen(path) as writer:
+        writer.mark("heading_start", take.marks["heading_start"])
+        writer.mark("heading_end", take.marks["heading_end"])
+        cal = heading_calibration(take, skeleton, mapping, stance, second_stance(skeleton, stance))
+        writer.add_calibration(cal)  # same validity as the stance's own, later in the journal: it supersedes it
     return cal
 
 

@@ -40,7 +40,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from orient2_core.body.bake import heading_calibration
+from orient2_core.body.bake import journal_heading
 from orient2_core.body.mapping import Mapping, suggest_mapping
 from orient2_core.body.stance import Calibration, second_stance, stance_pose
 from orient2_core.body.take import TakeWriter, read_take
@@ -178,15 +178,9 @@ def simulate_take(clip: str | os.PathLike[str] | Animation, out: str | os.PathLi
         raise MappingError(f"the simulated capture started too late for a stance window before {clip_start_s} s")
     heading = None
     if window_b is not None:
-        take = read_take(out)
-        shift = clip_start_s - take.marks["capture_start"]  # device clock minus the take's clock
-        take.marks["heading_start"], take.marks["heading_end"] = window_b[0] - shift, window_b[1] - shift
-        stance = stance_pose(anim.skeleton, anim, 0)
-        heading = heading_calibration(take, anim.skeleton, mapping, stance, second_stance(anim.skeleton, stance))
-        with TakeWriter.reopen(out) as writer:
-            writer.mark("heading_start", take.marks["heading_start"])
-            writer.mark("heading_end", take.marks["heading_end"])
-            writer.add_calibration(heading)  # supersedes the stance's own (same validity, later in the journal)
+        shift = clip_start_s - read_take(out).marks["capture_start"]  # device clock minus the take's clock
+        heading = journal_heading(out, (window_b[0] - shift, window_b[1] - shift), skeleton=anim.skeleton,
+                                  mapping=mapping, stance=stance_pose(anim.skeleton, anim, 0))
     if tracker is not None:  # the external reference point's stream, journalled beside the devices' (tracker.py)
         start = read_take(out).marks["capture_start"]
         point, arrival, ned = tracker_stream(turned(anim, subject_heading_rad), start, tracker,
