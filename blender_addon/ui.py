@@ -124,6 +124,11 @@ class ORIENT2_PT_capture(_Panel, bpy.types.Panel):
         session = live.current()
         layout.operator("orient2.use_rig", icon="ARMATURE_DATA")
         layout.operator("orient2.calibrate", icon="POSE_HLT")
+        layout.operator("orient2.heading_pose", icon="ORIENTATION_VIEW")
+        from .operators import HeadingWindow
+
+        if HeadingWindow.current is not None and HeadingWindow.current.session is session:
+            layout.label(text=HeadingWindow.current.state(), icon="TIME")
         if session is not None and session.calibration_state:
             layout.label(text=session.calibration_state, icon="TIME")
         elif session is not None and session.calibration is not None:

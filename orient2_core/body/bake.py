@@ -33,7 +33,7 @@ from __future__ import annotations
 import os
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -56,7 +56,7 @@ from orient2_core.model import frames, quat
 from orient2_core.model.skeleton import Animation, Skeleton
 
 __all__ = ["MAX_HEADING_RESIDUAL_DEG", "Bake", "bake", "bake_file", "heading_calibration", "journal_heading",
-           "output_times", "stance_calibration"]
+           "output_times", "stance_calibration", "with_heading"]
 
 #: Output frames posed at a time: bounds the working arrays (≈ 40 MB for 21 joints) whatever the take's length.
 _CHUNK_FRAMES = 1 << 15
@@ -184,19 +184,48 @@ def heading_calibration(take: Take, skeleton: Skeleton, mapping: Mapping, stance
             raise MappingError(f"{take.path}: the take marks no {mark}, so the heading cannot be estimated")
     qa, ma = _window(take, mapping, take.marks["stance_start"], take.marks["stance_end"], "stance")
     qb, mb = _window(take, mapping, take.marks["heading_start"], take.marks["heading_end"], "heading pose")
-    mean_b = quat.mean(np.where(mb[..., None], 0.0, qb))
-    mean_a = quat.mean(np.where(ma[..., None], 0.0, qa))
-    psi, residual = estimate_heading(skeleton, mapping, mean_a, mean_b, stance, second)
-    if not residual <= max_residual_deg:
-        raise MappingError(f"{take.path}: the stance and heading poses do not fit one heading (residual "
-                           f"{residual:.1f} deg > {max_residual_deg:g}); hold both still and change only the arms")
     # valid from the stance window's end, as the capture engine's own stance calibration is, which it supersedes
-    cal = calibrate(skeleton, mapping, qa, stance=stance, heading_rad=psi, missing=ma,
-                    valid_from_s=take.marks["stance_end"])
-    spread = np.degrees(quat.angle_between(np.where(mb[..., None], mean_b, qb), mean_b[None])).max(axis=0)
-    cal.extra.update({"heading_rad": psi, "heading_residual_deg": residual,
-                      "second_spread_deg": [float(x) for x in spread]})
-    return cal
+    cal = calibrate(skeleton, mapping, qa, stance=stance, missing=ma, valid_from_s=take.marks["stance_end"])
+    try:
+        return with_heading(skeleton, cal, qb, mb, second=second, max_residual_deg=max_residual_deg)
+    except MappingError as exc:
+        raise MappingError(f"{take.path}: {exc}") from None
+
+
+def with_heading(skeleton: Skeleton, calibration: Calibration, second_quats: ArrayLike,
+                 missing: ArrayLike | None = None, *, second: tuple | None = None,
+                 max_residual_deg: float = MAX_HEADING_RESIDUAL_DEG) -> Calibration:
+    """``calibration`` (a stance calibration, any heading assumed) with the subject's heading estimated from the
+    device samples (N, D, 4) of a second pose held after it (``second``, default :func:`stance.second_stance` of
+    its stance: the arms lowered 60°), for a live session that kept no stance window: the stance's mean device
+    orientations come back from the calibration itself (``Q = H M W_stance O``), so every strap's yaw follows as in
+    :func:`heading_calibration` (same ``extra`` figures, same :class:`MappingError` for a bad pair of poses)."""
+    calibration.check(skeleton)
+    stance = (calibration.stance_rotations, calibration.stance_translations)
+    second = second_stance(skeleton, stance) if second is None else second
+    q = quat.normalize(np.asarray(second_quats, np.float64))
+    miss = np.zeros(q.shape[:2], bool) if missing is None else np.asarray(missing, bool)
+    if q.ndim != 3 or q.shape[1:] != (len(calibration.device_ids), 4) or not (~miss).any(axis=0).all():
+        raise MappingError(f"the heading pose needs samples of every mapped device, shape (samples, "
+                           f"{len(calibration.device_ids)}, 4), got {q.shape}")
+    joints = calibration.mapping.joint_indices(skeleton)
+    _, world = Animation(skeleton, np.asarray(stance[0])[None], np.asarray(stance[1])[None], 1.0).forward_kinematics()
+
+    def segment_ned(psi: float) -> NDArray[np.float64]:
+        return quat.multiply(quat.multiply(quat.from_axis_angle([0.0, 0.0, 1.0], psi), frames.NED_FROM_YUP),
+                             world[0, joints])
+
+    mean_a = quat.multiply(segment_ned(calibration.heading_rad), calibration.sensor_to_segment)
+    mean_b = quat.mean(np.where(miss[..., None], 0.0, q))
+    psi, residual = estimate_heading(skeleton, calibration.mapping, mean_a, mean_b, stance, second)
+    if not residual <= max_residual_deg:
+        raise MappingError(f"the stance and heading poses do not fit one heading (residual {residual:.1f} deg > "
+                           f"{max_residual_deg:g}); hold both still and change only the arms")
+    spread = np.degrees(quat.angle_between(np.where(miss[..., None], mean_b, q), mean_b[None])).max(axis=0)
+    extra = {**calibration.extra, "heading_rad": psi, "heading_residual_deg": residual,
+             "second_spread_deg": [float(x) for x in spread]}
+    return replace(calibration, sensor_to_segment=quat.multiply(quat.conjugate(segment_ned(psi)), mean_a),
+                   heading_rad=psi, extra=extra)
 
 
 def journal_heading(path: str | os.PathLike[str], window_s: tuple[float, float], *, skeleton: Skeleton | None = None,
