@@ -16,6 +16,8 @@ bpy = pytest.importorskip("bpy")
 if os.name != "posix":
     pytest.skip("the emulated basestation serves a POSIX pseudo-terminal", allow_module_level=True)
 
+from test_record_heading import CLIP, _subject  # noqa: E402
+
 import blender_addon  # noqa: E402
 from blender_addon import live  # noqa: E402
 from blender_addon.operators import HeadingWindow  # noqa: E402
@@ -23,8 +25,6 @@ from orient2_core.body import stance  # noqa: E402
 from orient2_core.body.mapping import suggest_layout  # noqa: E402
 from orient2_core.model import quat  # noqa: E402
 from orient2_core.model.skeleton import Animation  # noqa: E402
-
-from test_record_heading import CLIP, _subject  # noqa: E402
 
 RATE_HZ = 64.0
 FACING_DEG = 40.0
