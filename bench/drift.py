@@ -12,10 +12,12 @@ the true orientation (BROAD's definition: the error rotation's part about the ve
 segment: worst after the first 10 s, worst in the minute after the disturbance starts, and the mean; baseline:
 the gyros alone (no correction at all) in the same run. Goal: every segment within 5° of the truth throughout.
 
-    .venv/bin/python bench/drift.py [--minutes 10] [--walk 0.02] [--rate 128] [--json]
+Beside the device filter's figures, the same estimates after the body-model correction of issue 10
+(:class:`orient2_core.body.align.StayAligned`, "stay aligned": the knees' hinge constraint): the take is
+calibrated as a capture is, from the first 0.5 s of the dance (it starts standing in its first frame), and the
+corrected device orientations are judged the same way.
 
-The body-model correction of issue 10 ("stay aligned": neighbouring segments and joint limits constraining
-heading) is not in this run; the figures are the device filter's alone.
+    .venv/bin/python bench/drift.py [--minutes 10] [--walk 0.02] [--rate 128] [--json]
 """
 
 from __future__ import annotations
@@ -30,7 +32,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from orient2_core.body.align import StayAligned
 from orient2_core.body.mapping import suggest_mapping
+from orient2_core.body.stance import calibrate, stance_pose
 from orient2_core.device.filter import FilterParams, estimate_orientation
 from orient2_core.device.motion import MagneticDipole, MotionTrack
 from orient2_core.device.sensors import SensorBoard, TimedDisturbance
@@ -41,6 +45,8 @@ from orient2_core.sim.gait import locomotion
 SKELETON = Path(__file__).resolve().parents[1] / "examples" / "data" / "cmu_02_01.bvh"
 GOAL_DEG = 5.0
 DISTURB_AT_S, DISTURB_S = 300.0, 30.0
+STANCE_S = (0.1, 0.6)  # the calibration window: the dance's first frame held (its start standing)
+METHODS = ("ours", "ours + stay aligned", "gyro only")
 
 
 def run(minutes: float, walk_dps: float, rate_hz: float, seed: int = 0) -> dict:
@@ -51,8 +57,9 @@ def run(minutes: float, walk_dps: float, rate_hz: float, seed: int = 0) -> dict:
     start = min(DISTURB_AT_S, 0.5 * minutes * 60.0)
     steel = TimedDisturbance(MagneticDipole((0.6, 0.0, -1.0), (20.0, 0.0, 0.0)), start, start + DISTURB_S)
     t = np.arange(0.0, anim.duration_s, 1.0 / rate_hz)
-    rows = []
-    for k, (device, joint) in enumerate(mapping.joints.items()):
+    est = {name: [] for name in ("ours", "gyro only")}
+    truth = []
+    for k, (_device, joint) in enumerate(mapping.joints.items()):
         mount = quat.normalize(rng.normal(size=4))
         track = MotionTrack.from_animation(anim, joint, mount=mount, disturbances=(steel,))
         sig = track.evaluate(t)
@@ -61,19 +68,31 @@ def run(minutes: float, walk_dps: float, rate_hz: float, seed: int = 0) -> dict:
         g, a, m = board.sample(sig.gyr_rad_s, sig.acc_m_s2, sig.mag_ut, rate_hz, since_power_on_s=t + 1.0)
         cal = board.true_calibration()
         g, a, m = cal.gyro.to_units(g), cal.accel.to_units(a), cal.mag.to_units(m)
-        settled = t >= 10.0
-        window = (t >= start) & (t < start + 60.0)
-        row = {"device": device, "joint": joint, "role": mapping.roles.get(device, "")}
-        for name, params in (("ours", FilterParams()), ("gyro only", FilterParams.paper(gain_k=0.0))):
-            q = estimate_orientation(g, a, m, rate_hz, params)
-            head = np.degrees(quat.error_angles(q, sig.q)[1])
+        est["ours"].append(estimate_orientation(g, a, m, rate_hz, FilterParams()))
+        est["gyro only"].append(estimate_orientation(g, a, m, rate_hz, FilterParams.paper(gain_k=0.0)))
+        truth.append(sig.q)
+    q_true = np.stack(truth, axis=1)
+    q = {name: np.stack(v, axis=1) for name, v in est.items()}  # (N, D, 4), mapping order
+    window = slice(*(round(x * rate_hz) for x in STANCE_S))
+    stance_cal = calibrate(skeleton, mapping, q["ours"][window], stance=stance_pose(skeleton, anim, 0))
+    t1 = time.perf_counter()
+    q["ours + stay aligned"], corrections = StayAligned(skeleton, stance_cal).correct(q["ours"], rate_hz)
+    align_s = time.perf_counter() - t1
+    settled = t >= 10.0
+    window_s = (t >= start) & (t < start + 60.0)
+    rows = []
+    for k, (device, joint) in enumerate(mapping.joints.items()):
+        row = {"device": device, "joint": joint, "role": mapping.roles.get(device, ""),
+               "correction_max_deg": round(float(np.degrees(np.abs(corrections[:, k]).max())), 2)}
+        for name in METHODS:
+            head = np.degrees(quat.error_angles(q[name][:, k], q_true[:, k])[1])
             row[name] = {"max_deg": round(float(head[settled].max()), 2),
-                         "disturbance_max_deg": round(float(head[window].max()), 2),
+                         "disturbance_max_deg": round(float(head[window_s].max()), 2),
                          "mean_deg": round(float(head[settled].mean()), 2)}
         rows.append(row)
     return {"minutes": minutes, "walk_dps_per_sqrt_s": walk_dps, "rate_hz": rate_hz, "disturbance_s": [start,
-            start + DISTURB_S], "segments": rows,
-            "goal_met": all(r["ours"]["max_deg"] <= GOAL_DEG for r in rows)}
+            start + DISTURB_S], "segments": rows, "align_s": round(align_s, 2),
+            "goal_met": {name: all(r[name]["max_deg"] <= GOAL_DEG for r in rows) for name in METHODS}}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -91,17 +110,19 @@ def main(argv: list[str] | None = None) -> int:
     else:
         lo, hi = report["disturbance_s"]
         print(f"heading error over {args.minutes:g} min, gyro bias walk {args.walk:g} deg/s/sqrt(s), steel object "
-              f"{lo:.0f}-{hi:.0f} s ({report['wall_s']:.0f} s wall)")
-        print(f"{'segment':<16} {'ours max':>9} {'in dist.':>9} {'mean':>7} {'gyro max':>9} {'in dist.':>9} "
-              f"{'mean':>7} {'x ours':>7}")
+              f"{lo:.0f}-{hi:.0f} s ({report['wall_s']:.0f} s wall; stay aligned {report['align_s']:.1f} s)")
+        print("per method: max after 10 s / max in the minute from the disturbance / mean (deg)")
+        print(f"{'segment':<16} " + " ".join(f"{name:>22}" for name in METHODS) + f" {'ours/aligned':>12}")
         for r in report["segments"]:
-            o, g = r["ours"], r["gyro only"]
-            ratio = g["max_deg"] / o["max_deg"] if o["max_deg"] > 0 else float("inf")
-            print(f"{r['role'] or r['joint']:<16} {o['max_deg']:8.2f}° {o['disturbance_max_deg']:8.2f}° "
-                  f"{o['mean_deg']:6.2f}° {g['max_deg']:8.2f}° {g['disturbance_max_deg']:8.2f}° {g['mean_deg']:6.2f}° "
-                  f"{ratio:6.1f}x")
-        print(f"goal: every segment within {GOAL_DEG:g} deg throughout: {'met' if report['goal_met'] else 'NOT met'}")
-    return 0 if report["goal_met"] else 1
+            cells = [f"{r[n]['max_deg']:6.2f} {r[n]['disturbance_max_deg']:6.2f} {r[n]['mean_deg']:6.2f}"
+                     for n in METHODS]
+            o, s = r["ours"]["max_deg"], r["ours + stay aligned"]["max_deg"]
+            ratio = o / s if s > 0 else float("inf")
+            print(f"{r['role'] or r['joint']:<16} " + " ".join(f"{c:>22}" for c in cells) + f" {ratio:11.2f}x")
+        for name in METHODS:
+            met = report["goal_met"][name]
+            print(f"goal: every segment within {GOAL_DEG:g} deg throughout, {name}: {'met' if met else 'NOT met'}")
+    return 0 if report["goal_met"]["ours + stay aligned"] else 1
 
 
 if __name__ == "__main__":

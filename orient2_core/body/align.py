@@ -45,7 +45,7 @@ from orient2_core.body.mapping import suggest_layout
 from orient2_core.body.stance import Calibration
 from orient2_core.errors import MappingError
 from orient2_core.model import quat
-from orient2_core.model.skeleton import Skeleton
+from orient2_core.model.skeleton import Animation, Skeleton
 
 __all__ = ["AlignParams", "StayAligned"]
 
@@ -90,13 +90,6 @@ def _roles(skeleton: Skeleton, calibration: Calibration) -> dict[int, str]:
     return {k: by_joint.get(mapping.joints[d], "") for k, d in enumerate(mapping.device_ids)}
 
 
-def _world(skeleton: Skeleton, rotations: Array) -> Array:
-    world = np.empty_like(rotations)
-    for j, p in enumerate(skeleton.parents):
-        world[j] = rotations[j] if p < 0 else quat.multiply(world[p], rotations[j])
-    return world
-
-
 class StayAligned:
     """The body-model heading correction for one skeleton and calibration (module docstring)."""
 
@@ -107,7 +100,9 @@ class StayAligned:
         joints = calibration.mapping.joint_indices(skeleton)
         roles = _roles(skeleton, calibration)
         column = {r: k for k, r in roles.items() if r}
-        stance_world = _world(skeleton, np.asarray(calibration.stance_rotations, np.float64))
+        _, fk = Animation(skeleton, np.asarray(calibration.stance_rotations, np.float64)[None],
+                          np.asarray(calibration.stance_translations, np.float64)[None], 1.0).forward_kinematics()
+        stance_world = fk[0]
         self._offsets = quat.conjugate(np.asarray(calibration.sensor_to_segment, np.float64))  # O*
         edges = []
         for role, parent_role in _HINGES.items():
