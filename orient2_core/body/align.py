@@ -66,13 +66,25 @@ class AlignParams:
     sigma_dev_deg: float = 3.0
     #: the heading error's random walk while the field is rejected: a warm MEMS gyro's bias, deg/s.
     drift_dps: float = 0.5
+    #: how long the field may stay rejected: the device filter adopts a steady new field after
+    #: ``FilterParams.mag_new_s``; over such a spell the error grows by ``drift_dps`` × it (a random walk whose
+    #: variance reaches that square over the spell), s
+    drift_spell_s: float = 20.0
     #: measurements pooled per filter update, s.
     block_s: float = 0.25
     #: time over which a joint's genuine slack decorrelates (one step), s.
     slack_corr_s: float = 0.5
     #: innovations beyond this many standard deviations are not believed.
     gate_sigma: float = 4.0
+    #: also pull hips, spine and ankles towards the stance's relative heading (a relaxed posture on average)
+    relaxed: bool = False
+    #: how long a genuine twist of those joints persists (a dance figure, a turn), s
+    relaxed_corr_s: float = 5.0
 
+
+#: relaxed-posture joints: (parent role, child role) → the genuine twist about the vertical, RMS degrees
+_RELAXED = {("pelvis", "left_thigh"): 15.0, ("pelvis", "right_thigh"): 15.0, ("pelvis", "chest"): 20.0,
+            ("left_shin", "left_foot"): 15.0, ("right_shin", "right_foot"): 15.0}
 
 #: the hinge joints used: child role → parent role (the knee: shin on thigh)
 _HINGES = {"left_shin": "left_thigh", "right_shin": "right_thigh"}
@@ -115,9 +127,18 @@ class StayAligned:
             u = np.cross(h, [0.0, 0.0, 1.0] if abs(h[2]) < 0.9 else [1.0, 0.0, 0.0])
             u /= np.linalg.norm(u)
             axes = np.stack([u, np.cross(h, u)])  # the constrained axes: perpendicular to the hinge
-            slack = p.knee_slack_deg
-            edges.append((pa, c, r0, axes, np.radians(slack)))
+            edges.append((pa, c, r0, axes, np.radians(p.knee_slack_deg), p.slack_corr_s))
+        if p.relaxed:
+            for (parent_role, role), slack in _RELAXED.items():
+                if role not in column or parent_role not in column:
+                    continue
+                c, pa = column[role], column[parent_role]
+                wc, wp = stance_world[joints[c]], stance_world[joints[pa]]
+                r0 = quat.multiply(quat.conjugate(wp), wc)
+                axes = quat.rotate(quat.conjugate(wp), [0.0, 1.0, 0.0])[None]  # the stance's vertical
+                edges.append((pa, c, r0, axes, np.radians(slack), p.relaxed_corr_s))
         self.edges = edges
+        self._corr_s = np.array([e[5] for e in edges])
         n = len(joints)
         self.x = np.zeros(n)  # heading error estimate per device, rad
         self.cov = np.eye(n) * np.radians(p.sigma_dev_deg) ** 2
@@ -138,7 +159,7 @@ class StayAligned:
         n = q.shape[0]
         delta = np.zeros((n, len(self.edges)))
         info = np.zeros((n, len(self.edges)))
-        for e, (pa, c, r0, axes, slack) in enumerate(self.edges):
+        for e, (pa, c, r0, axes, slack, _corr) in enumerate(self.edges):
             wp = quat.multiply(q[:, pa], self._offsets[pa])
             wc = quat.multiply(q[:, c], self._offsets[c])
             d = quat.multiply(quat.multiply(quat.conjugate(wp), wc), quat.conjugate(r0))  # deviation, parent frame
@@ -161,7 +182,7 @@ class StayAligned:
         p = self.params
         a = np.exp(-dt / p.tau_mag_s)
         sd = np.radians(p.sigma_dev_deg)
-        q_var = sd ** 2 * (1.0 - a * a) + (np.radians(p.drift_dps) * dt) ** 2
+        q_var = sd ** 2 * (1.0 - a * a) + np.radians(p.drift_dps) ** 2 * p.drift_spell_s * dt
         self.x *= a
         self.cov = a * a * self.cov + q_var * np.eye(self.x.size)
         for e, (pa, c, *_rest) in enumerate(self.edges):
@@ -181,8 +202,7 @@ class StayAligned:
         """A block's pooled measurement per edge from its frames' summed information and information-weighted
         ``Δ``: the mean, and the information of the mean frame times the independent looks in the block."""
         mean = np.where(info_sum > 0, weighted_sum / np.where(info_sum > 0, info_sum, 1.0), 0.0)
-        looks = max(1.0, seconds / self.params.slack_corr_s)
-        return info_sum / n_frames * looks, mean
+        return info_sum / n_frames * (seconds / self._corr_s), mean
 
     def _apply(self, q: Array, x: Array) -> Array:
         """Device quaternions turned by ``−x`` (per device, or per frame and device) about NED down."""
