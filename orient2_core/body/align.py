@@ -76,6 +76,11 @@ class AlignParams:
     slack_corr_s: float = 0.5
     #: innovations beyond this many standard deviations are not believed.
     gate_sigma: float = 4.0
+    #: learn each knee's flexion axis from its motion (the dominant axis of its rotation from the stance) once it
+    #: has bent this much — seconds of a 30° bend (a stride bends the knee 60°) — and flexion dominates its motion
+    #: (4× the next axis); before, and when off, the stance's lateral axis. Skeletons' knee axes differ by degrees
+    #: (CMU's tibia axes are tilted), which a fixed lateral axis reads as heading error.
+    learn_axis_s: float | None = 1.0
     #: also pull hips, spine and ankles towards the stance's relative heading (a relaxed posture on average)
     relaxed: bool = False
     #: how long a genuine twist of those joints persists (a dance figure, a turn), s
@@ -117,6 +122,7 @@ class StayAligned:
         stance_world = fk[0]
         self._offsets = quat.conjugate(np.asarray(calibration.sensor_to_segment, np.float64))  # O*
         edges = []
+        self._hinges: list[int] = []
         for role, parent_role in _HINGES.items():
             if role not in column or parent_role not in column:
                 continue
@@ -128,6 +134,7 @@ class StayAligned:
             u /= np.linalg.norm(u)
             axes = np.stack([u, np.cross(h, u)])  # the constrained axes: perpendicular to the hinge
             edges.append((pa, c, r0, axes, np.radians(p.knee_slack_deg), p.slack_corr_s))
+            self._hinges.append(len(edges) - 1)
         if p.relaxed:
             for (parent_role, role), slack in _RELAXED.items():
                 if role not in column or parent_role not in column:
@@ -139,6 +146,11 @@ class StayAligned:
                 edges.append((pa, c, r0, axes, np.radians(slack), p.relaxed_corr_s))
         self.edges = edges
         self._corr_s = np.array([e[5] for e in edges])
+        self.axes = [e[3] for e in edges]  # each edge's constrained axes (parent frame), hinges' learnt as they go
+        # each knee's deviation moments (Σ 1, Σ v, Σ v vᵀ): a heading error adds a slowly varying part along the
+        # vertical, which the covariance leaves out while the flexion's swings stay in it
+        self._moments = {e: [0.0, np.zeros(3), np.zeros((3, 3))] for e in self._hinges}
+        self._pending = {e: [0.0, np.zeros(3), np.zeros((3, 3))] for e in self._hinges}
         n = len(joints)
         self.x = np.zeros(n)  # heading error estimate per device, rad
         self.cov = np.eye(n) * np.radians(p.sigma_dev_deg) ** 2
@@ -159,12 +171,19 @@ class StayAligned:
         n = q.shape[0]
         delta = np.zeros((n, len(self.edges)))
         info = np.zeros((n, len(self.edges)))
-        for e, (pa, c, r0, axes, slack, _corr) in enumerate(self.edges):
+        for e, (pa, c, r0, _axes, slack, _corr) in enumerate(self.edges):
+            axes = self.axes[e]
             wp = quat.multiply(q[:, pa], self._offsets[pa])
             wc = quat.multiply(q[:, c], self._offsets[c])
             d = quat.multiply(quat.multiply(quat.conjugate(wp), wc), quat.conjugate(r0))  # deviation, parent frame
             v = quat.rotate(quat.conjugate(wp), _DOWN)  # the world vertical in the parent's frame
             w, vec = d[:, :1], d[:, 1:]
+            if e in self._pending:
+                sign = np.where(w < 0, -1.0, 1.0)  # q and −q: one rotation
+                acc = self._pending[e]
+                acc[0] += vec.shape[0]
+                acc[1] += (sign * vec).sum(axis=0)
+                acc[2] += vec.T @ vec
             turned = -(w * v + np.cross(v, vec))  # vector part of (−v) ⊗ d; its scalar part is free
             a, b = vec @ axes.T, turned @ axes.T
             m00, m01, m11 = np.sum(a * a, 1), np.sum(a * b, 1), np.sum(b * b, 1)
@@ -174,6 +193,26 @@ class StayAligned:
             delta[:, e] = 2.0 * phi
             info[:, e] = gap / slack ** 2
         return delta, info
+
+    def _learn(self, dt: float) -> None:
+        """At a block's end: fold its knee deviations into each knee's moments and re-derive the hinge's axes from
+        their covariance (``learn_axis_s``)."""
+        need = self.params.learn_axis_s
+        for e, pending in self._pending.items():
+            total = self._moments[e]
+            for k in range(3):
+                total[k] = total[k] + pending[k]
+            pending[0], pending[1], pending[2] = 0.0, np.zeros(3), np.zeros((3, 3))
+            if need is None or total[0] == 0:
+                continue
+            mean = total[1] / total[0]
+            lam, vecs = np.linalg.eigh(total[2] / total[0] - np.outer(mean, mean))
+            seconds_bent = total[0] * dt * lam[2] / np.sin(np.radians(15.0)) ** 2
+            if seconds_bent >= need and lam[2] >= 4.0 * lam[1]:
+                h = vecs[:, 2]
+                u = np.cross(h, [0.0, 0.0, 1.0] if abs(h[2]) < 0.9 else [1.0, 0.0, 0.0])
+                u /= np.linalg.norm(u)
+                self.axes[e] = np.stack([u, np.cross(h, u)])
 
     # ------------------------------------------------------------------------------------------------- filter
 
@@ -217,12 +256,13 @@ class StayAligned:
             return q, np.zeros(q.shape[:2])
         dt = 1.0 / float(rate_hz)
         per = max(1, round(self.params.block_s * rate_hz))
-        delta, info = self._measure(q)
         x_out = np.empty(q.shape[:2])
         for a in range(0, q.shape[0], per):
             b = min(a + per, q.shape[0])
             x_out[a:b] = self.x  # the frames of a block use the estimate before it (causal, as live)
-            i, m = self._pooled(info[a:b].sum(axis=0), (info[a:b] * delta[a:b]).sum(axis=0), (b - a) * dt, b - a)
+            delta, info = self._measure(q[a:b])
+            self._learn(dt)
+            i, m = self._pooled(info.sum(axis=0), (info * delta).sum(axis=0), (b - a) * dt, b - a)
             self._update(i, m, (b - a) * dt)
         return self._apply(q, x_out), x_out
 
@@ -238,6 +278,7 @@ class StayAligned:
         self._acc_n += 1
         per = max(1, round(self.params.block_s * rate_hz))
         if self._acc_n >= per:
+            self._learn(1.0 / rate_hz)
             seconds = self._acc_n / rate_hz
             self._update(*self._pooled(self._acc_info, self._acc_sum, seconds, self._acc_n), seconds)
             self._acc_info[:] = 0.0
