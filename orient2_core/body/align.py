@@ -23,11 +23,13 @@ disagrees with its chain's is pulled to its neighbours' consensus. Measurements 
 decorrelates (``slack_corr_s``: a step), and a measurement whose innovation is beyond ``gate_sigma`` standard
 deviations (the joint really twisted, or a tracking glitch) is left out. The other joints turn about the vertical
 within wide ranges — shoulder any, hip ±40°, spine ±35°, neck ±70°, and the foot on the shank through the ankle
-and subtalar joints by tens of degrees (measured on the generated dance, whose planted feet stay put while the leg
-turns over them: ±20° per frame) — so they constrain nothing a real performer would not do for a long time;
+and subtalar joints by tens of degrees (a planted foot stays put while the leg turns over it; bench/README.md, drift)
+— so they constrain nothing a real performer would not do for a long time;
 they are not used (a correction that drags a genuinely twisted segment is worse than drift) and their segments
-keep the device filter's heading. The knee gives only the *difference* of thigh and shin: with nothing saying
-which of the two is disturbed, the filter splits it by their uncertainties.
+keep the device filter's heading (``relaxed`` adds them as weak relaxed-posture pulls, off by default). The knee's
+flexion axis is the stance's lateral axis until the knee has bent enough to learn it from its own motion
+(``learn_axis_s``). The knee gives only the *difference* of thigh and shin: with nothing saying which of the two is
+disturbed (the take holds no field magnitude or dip), the filter splits it by their uncertainties.
 
 :class:`StayAligned` runs the same filter over a batch (:meth:`StayAligned.correct`, used at bake) or frame by
 frame (:meth:`StayAligned.step`, live); both take and return device quaternions (sensor → NED, columns in
