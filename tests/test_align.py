@@ -127,3 +127,11 @@ def test_bake_runs_it_when_asked(walk, tmp_path):
     j = skeleton.index(mapping.joints[mapping.device_ids[shin]])
     knee_twist = quat.angle_between(plain.animation.rotations[-1, j], aligned.animation.rotations[-1, j])
     assert np.degrees(knee_twist) > 3.0  # the posed knee changed where the correction acted
+    # the command line's switch: the same bake
+    from orient2_core.cli import main
+
+    for flag, name in (([], "plain.bvh"), (["--align"], "aligned.bvh")):
+        assert main(["bake", str(path), "--to", str(tmp_path / name), "--no-root-motion", *flag]) == 0
+    for name, ref in (("plain.bvh", plain), ("aligned.bvh", aligned)):
+        back = read_bvh(tmp_path / name)
+        assert np.degrees(quat.angle_between(back.rotations[-1, j], ref.animation.rotations[-1, j])) < 0.01
