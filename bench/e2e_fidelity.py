@@ -25,8 +25,10 @@ simulation's real-time ratio (simulated seconds / wall seconds, 15 devices, un-p
 (issue 10), every clip, 1 % packet loss:
 rotation on plausible samples mean ≤ 2°, p95 ≤ 6°; hips path mean and end ≤ 5 % of the path on clips that
 travel (hips end ≥ 1.5 m from their start: walks, runs); skate ≤ 2 cm per step; floor ≤ 1 cm; torso ≤ 3° mean;
-and with a simulated tracker on the hips fused (``sim.tracker``: 30 Hz, 50 ms latency, 4 mm noise, 5 % dropouts,
-a 0.5 s occlusion; row "ours + reference point") hips path mean ≤ 2 cm.
+and with a simulated tracker on the hips fused (``sim.tracker``: 30 Hz, 50 ms latency + ≤ 5 ms jitter, 4 mm noise,
+5 % dropouts, a 0.5 s occlusion, its capture instants stamped; row "ours + reference point") hips path mean ≤ 2 cm;
+row "+ reference, unstamped": the same stream without stamps, its latency estimated at bake (no goal: shown to
+say what the stamps buy).
 
     .venv/bin/python bench/e2e_fidelity.py [--clips DIR] [--locomotion] [--loss 0.01] [--seed 0] [--json]
 
@@ -243,7 +245,9 @@ def run_clip(path: Path, loss: float, seed: int, workdir: Path) -> dict:
     chain = read_take(take_path)
     clip, rate = cap.clip, cap.clip.rate_hz
     baked = bake(chain, fps=rate, reference=False).animation
-    anchored = bake(chain, fps=rate)  # with the simulated tracker's reference point fused
+    anchored = bake(chain, fps=rate)  # with the simulated tracker's reference point fused (its capture stamps)
+    chain.position_capture_s.clear()
+    estimated = bake(chain, fps=rate)  # the same stream without stamps: its latency estimated from the data
     soles = sole_points(clip.skeleton)
     layout = suggest_layout(clip.skeleton)
     torso = (clip.skeleton.index(layout["pelvis"]), clip.skeleton.index(layout["head"]))
@@ -257,6 +261,8 @@ def run_clip(path: Path, loss: float, seed: int, workdir: Path) -> dict:
         rows["ours, plausible samples"] = plausible
     rows["ours + reference point"] = {**fidelity(clip, anchored.animation, cap.mapping).as_dict(),
                                       **motion_metrics(clip, anchored.animation, soles, steps, torso)}
+    rows["+ reference, unstamped"] = {**fidelity(clip, estimated.animation, cap.mapping).as_dict(),
+                                      **motion_metrics(clip, estimated.animation, soles, steps, torso)}
     stance = stance_pose(clip.skeleton, clip, 0)
     raws = [d.raw_samples() for d in cap.devices]
     recovery = saturation_recovery_s(clip, baked, cap.mapping, cap, raws)
@@ -283,6 +289,8 @@ def run_clip(path: Path, loss: float, seed: int, workdir: Path) -> dict:
             "saturation_episodes": len(recovery),
             "recovery_median_s": round(float(np.median(recovery)), 3) if recovery else None,
             "recovery_max_s": round(float(np.max(recovery)), 3) if recovery else None,
+            "reference_lag_ms": {k: round(1000 * b.reference.lag_s, 1) if b.reference else None
+                                 for k, b in (("stamped", anchored), ("estimated", estimated))},
             "travels": travels, "methods": rows, "goals": goals, "goal_met": all(goals.values())}
 
 
@@ -349,7 +357,8 @@ def main(argv: list[str] | None = None) -> int:
                   f"{r['steps']} planted steps (the source's own slide {r['source_skate_cm_per_step']:.2f} cm/step); "
                   f"{rec}; loss {r['loss_measured']:.2%}; simulated {r['simulated_s']:.1f} s in "
                   f"{r['simulate_s']:.1f} s = {r['realtime_ratio']:.1f}x real time; source peak "
-                  f"{r['peak_segment_dps']} °/s")
+                  f"{r['peak_segment_dps']} °/s; reference latency {r['reference_lag_ms']['stamped']} ms stamped, "
+                  f"{r['reference_lag_ms']['estimated']} ms estimated")
         if results:
             total = sum(r["simulated_s"] for r in results) / sum(r["simulate_s"] for r in results)
             print(f"\nsimulation (15 devices, full chain, un-paced): {total:.1f}x real time over all clips "

@@ -147,15 +147,25 @@ def test_an_external_reference_point_is_journalled_and_anchors_the_path(skeleton
     fused = path_error(cap.clip, anchored.animation)
     assert fused.mean_cm < 2.0 and fused.end_cm < 3.0 and fused.mean_cm < 0.2 * inertial.mean_cm
     assert anchored.reference is not None and anchored.reference.samples == times.size
+    # the simulated tracker stamps its capture instants (arrival minus the latency it reports), as real ones do
+    assert anchored.reference.stamped and abs(anchored.reference.lag_s - 0.08) < 1e-9
+    np.testing.assert_allclose(take.position_capture_s["Hips"], times - 0.08)
+    take.position_capture_s.clear()  # an unstamped stream: the latency is estimated from the data
+    estimated = bake(take, fps=clip.rate_hz)
+    assert not estimated.reference.stamped and abs(estimated.reference.lag_s - 0.08) < 0.04
+    assert path_error(cap.clip, estimated.animation).mean_cm < 0.5 * inertial.mean_cm
     assert path_error(cap.clip, bake(take, fps=clip.rate_hz, root_motion=False).animation).mean_cm > 20  # no root
     # the record: appended to a closed take, blocks of a point concatenate; bad samples refused in one line
     with TakeWriter.reopen(take_path) as w:
         w.append_positions("Head", [1.0, 2.0], [[0.0, 0.0, -1.6], [0.1, 0.0, -1.6]])
-        w.append_positions("Head", [3.0], [[0.2, 0.0, -1.6]])
+        w.append_positions("Head", [3.0], [[0.2, 0.0, -1.6]], capture_times_s=[2.96])
         with pytest.raises(TakeError, match="finite"):
             w.append_positions("Head", [4.0], [[np.nan, 0.0, 0.0]])
+        with pytest.raises(TakeError, match="capture times"):
+            w.append_positions("Head", [4.0, 5.0], [[0.0, 0.0, 0.0]] * 2, capture_times_s=[3.9])
     again = read_take(take_path)
     np.testing.assert_array_equal(again.positions["Head"][0], [1.0, 2.0, 3.0])
+    np.testing.assert_array_equal(again.position_capture_s["Head"], [np.nan, np.nan, 2.96])
     assert again.n_frames == take.n_frames and again.positions["Hips"][0].size == times.size
 
 
@@ -171,11 +181,20 @@ def test_reference_fusion_finds_the_latency_and_bridges_dropouts():
     t_ref = np.arange(0, 10, 1 / 30)
     t_ref = t_ref[(t_ref < 4) | (t_ref > 5)]
     stream = np.stack([np.interp(t_ref, t, true[:, c]) for c in range(3)], axis=-1)
-    fused, fit = fuse_reference(drifting, t, np.zeros_like(t[:, None]) + 0.0, t_ref + 0.07, stream, window_s=0.1)
-    assert abs(fit.lag_s - 0.07) < 0.006
+    fused, fit = fuse_reference(drifting, t, np.zeros_like(t[:, None]) + 0.0, t_ref + 0.07, stream)
+    assert abs(fit.lag_s - 0.07) < 0.006 and not fit.stamped
     err = np.linalg.norm(fused - true, axis=1)
     assert err[(t < 4) | (t > 5)].max() < 0.01 and err.max() < 0.05  # the gap bridged from both sides
     assert np.linalg.norm(drifting - true, axis=1).mean() > 10 * err.mean()
+    # stamped capture instants: no estimate; with 5 mm tracker noise the smoother's noise model finds that noise
+    # on the axis where the root does not drift (the others' drift, a ramp and a parabola, is no random walk)
+    rng = np.random.default_rng(1)
+    noisy = stream + rng.normal(0.0, 0.005, stream.shape)
+    fused, fit = fuse_reference(drifting, t, np.zeros_like(true), t_ref + 0.07, noisy, capture_times_s=t_ref)
+    assert fit.stamped and abs(fit.lag_s - 0.07) < 1e-9
+    assert 0.004 < fit.noise[1] < 0.006, fit.noise
+    err = np.linalg.norm(fused - true, axis=1)
+    assert err[(t < 4) | (t > 5)].mean() < 0.005  # averaged below the tracker's own noise (8.7 mm in 3-D)
 
 
 def test_live_anchoring_pulls_a_drifting_stream_back(skeleton):

@@ -260,12 +260,14 @@ def _fuse_reference(take: Take, skeleton: Skeleton, calibration: Calibration, ro
     if point is None:
         return None
     times, ned = take.positions[point]
+    stamps = take.position_capture_s.get(point)
     params = option if isinstance(option, RootMotionParams) else RootMotionParams()
     to_model = quat.conjugate(quat.multiply(quat.from_axis_angle([0.0, 0.0, 1.0], calibration.heading_rad),
                                             frames.NED_FROM_YUP))
     ref = quat.rotate(to_model, ned) / params.unit_m(skeleton)
     offset = point_positions(skeleton, skeleton.index(point), rotations, translations)
-    fused, fit = fuse_reference(translations[:, 0], t_out, offset, times, ref, trusted=grounded)
+    fused, fit = fuse_reference(translations[:, 0], t_out, offset, times, ref, capture_times_s=stamps,
+                                trusted=grounded)
     translations[:, 0, [0, 2]] = fused[:, [0, 2]]  # horizontally: the floor keeps the height (no foot below it)
     return fit
 

@@ -47,6 +47,9 @@ Array = NDArray[np.float64]
 #: Subject height assumed when the skeleton's unit is not known (the simulator's scaling).
 ASSUMED_HEIGHT_M = 1.70
 _MEDIAN_BLOCK = 1 << 14
+#: the longest spacing (s) over which the reference fusion's noise model is fitted: about one gait cycle, so the
+#: inertial path's per-step errors count as drift, not as the tracker's noise
+_NOISE_SCALE_S = 1.0
 
 
 @dataclass(frozen=True)
@@ -336,59 +339,133 @@ def point_positions(skeleton: Skeleton, joint: int, rotations: Array, translatio
 
 @dataclass(frozen=True)
 class ReferenceFit:
-    """The external reference point's fit: its estimated latency (s), and the residual (model units) between the
-    stream and the fused point (RMS)."""
+    """The external reference point's fit: the stream's latency (s; the median of arrival minus capture where the
+    tracker stamped its samples, else estimated), whether it was ``stamped``, the residual (model units) between
+    the stream and the fused point (RMS), and the smoother's noise model (:func:`fuse_reference`): the inertial
+    path's drift ``drift_per_s`` (model units² per second, per axis) and the stream's noise ``noise`` (model
+    units, per axis), both estimated from the stream-minus-inertial residual."""
 
     lag_s: float
     rms_residual: float
     samples: int
+    stamped: bool = False
+    drift_per_s: tuple[float, float, float] = (float("nan"),) * 3
+    noise: tuple[float, float, float] = (float("nan"),) * 3
 
 
-def fuse_reference(root: Array, times_s: Array, point_offset: Array, ref_times_s: Array, ref_pos: Array, *,
-                   window_s: float = 0.25, max_lag_s: float = 0.3,
-                   trusted: NDArray[np.bool_] | None = None) -> tuple[Array, ReferenceFit]:
-    """The root path ``root`` (F, 3) at ``times_s`` (F,) corrected by an external position stream of one body point
-    (``ref_pos`` (n, 3) at arrival times ``ref_times_s``, in the root's axes and units; ``point_offset`` (F, 3): the
-    point's position relative to the root at each output time).
+def _interp_rows(t: Array, times_s: Array, values: Array) -> Array:
+    """(n, C) values (F, C) at ``times_s`` linearly interpolated at ``t`` (n,), held past the ends."""
+    return np.stack([np.interp(t, times_s, values[:, c]) for c in range(values.shape[1])], axis=-1)
 
-    The stream's latency is the lag (0 … ``max_lag_s``, 5 ms steps) that leaves the least fast wiggle (beyond a
-    1 s average) in the stream-minus-inertial residual — the inertial path drifts slowly, so the right lag leaves
-    only drift (horizontally over the ``trusted`` output frames (F,), e.g. those with a foot on the ground, where
-    the inertial path is good, default all; vertically everywhere); the correction (stream minus
-    inertial point, at the stream's capture instants) is averaged over ``window_s`` (the tracker's noise) and
-    interpolated between samples (dropouts bridged linearly, held past the ends), so the inertial path keeps the
-    detail between samples and the stream anchors its position."""
-    t_ref = np.asarray(ref_times_s, np.float64)
-    p_ref = np.asarray(ref_pos, np.float64)
-    order = np.argsort(t_ref, kind="stable")
-    t_ref, p_ref = t_ref[order], p_ref[order]
-    point = root + point_offset
 
-    def at(t: Array) -> Array:
-        return np.stack([np.interp(t, times_s, point[:, c]) for c in range(3)], axis=-1)
-
-    if t_ref.size < 2:
-        return root.copy(), ReferenceFit(0.0, float("nan"), int(t_ref.size))
-
+def _estimate_lag(times_s: Array, point: Array, t_ref: Array, p_ref: Array, trust: NDArray[np.bool_],
+                  max_lag_s: float) -> float:
+    """The stream's latency (0 … ``max_lag_s``, 5 ms steps) that leaves the least fast wiggle (beyond a 1 s
+    average) in the stream-minus-inertial residual: the inertial path drifts slowly, so the right lag leaves only
+    drift (horizontally over the ``trust`` output frames, vertically everywhere)."""
     def averaged(t_cap: Array, values: Array, width_s: float) -> Array:
         cum = np.concatenate([np.zeros((1, values.shape[1])), np.cumsum(values, axis=0)])
         lo = np.searchsorted(t_cap, t_cap - width_s / 2, side="left")
         hi = np.searchsorted(t_cap, t_cap + width_s / 2, side="right")
         return (cum[hi] - cum[lo]) / (hi - lo)[:, None]
 
-    trust = np.ones(times_s.size, bool) if trusted is None else np.asarray(trusted, bool)
     best, best_cost = 0.0, np.inf
     for lag in np.arange(0.0, max_lag_s + 1e-9, 0.005):
         t_cap = t_ref - lag
-        resid = p_ref - at(t_cap)
-        wiggle = resid - averaged(t_cap, resid, 1.0)  # the right lag leaves only the slow drift
+        resid = p_ref - _interp_rows(t_cap, times_s, point)
+        wiggle = resid - averaged(t_cap, resid, 1.0)
         ok = trust[np.clip(np.searchsorted(times_s, t_cap), 0, times_s.size - 1)]
         cost = float(np.sum(wiggle[ok][:, [0, 2]] ** 2) + np.sum(wiggle[:, 1] ** 2))
         if cost < best_cost - 1e-12:
             best, best_cost = float(lag), cost
-    t_cap = t_ref - best
-    smooth = averaged(t_cap, p_ref - at(t_cap), window_s)
-    correction = np.stack([np.interp(times_s, t_cap, smooth[:, c]) for c in range(3)], axis=-1)
-    fused = root + correction
-    rms = float(np.sqrt(np.mean(np.sum((p_ref - (at(t_cap) + smooth)) ** 2, axis=-1))))
-    return fused, ReferenceFit(best, rms, int(t_ref.size))
+    return best
+
+
+def _noise_model(t: Array, z: Array) -> tuple[Array, Array]:
+    """Per axis, the random-walk drift rate ``q`` (units²/s) and white noise ``r`` (units²) of a residual
+    ``z`` (n, C) sampled at ``t`` (n,): increments over ``k`` = 1, 2, 4, … samples, up to ``_NOISE_SCALE_S``,
+    have variance ``q·Δt_k + 2r`` (the Allan-variance idea), fitted by least squares weighted by each variance's
+    own size (an estimated variance's spread is proportional to it)."""
+    rate = 1.0 / float(np.median(np.diff(t))) if t.size > 1 and np.median(np.diff(t)) > 0 else 1.0
+    rows, rhs = [], []
+    k = 1
+    while t.size > k + 1 and (k == 1 or k <= _NOISE_SCALE_S * rate):
+        d = z[k:] - z[:-k]
+        rows.append([float(np.median(t[k:] - t[:-k])), 2.0])
+        rhs.append(np.mean((d - d.mean(axis=0)) ** 2, axis=0))
+        k *= 2
+    scale = float(np.mean(np.var(z, axis=0))) + 1e-18
+    tiny = 1e-9 * scale
+    if len(rows) < 2:
+        return np.full(z.shape[1], scale), np.full(z.shape[1], scale)
+    a, b = np.array(rows), np.maximum(np.array(rhs), tiny)  # (S, 2), (S, C)
+    sol = np.array([np.linalg.lstsq(a / b[:, c:c + 1], np.ones(len(rows)), rcond=None)[0]
+                    for c in range(z.shape[1])]).T  # (2, C)
+    return np.maximum(sol[0], tiny), np.maximum(sol[1], tiny)
+
+
+def _smooth_random_walk(t: Array, z: Array, q: Array, r: Array) -> Array:
+    """The fixed-interval (Rauch–Tung–Striebel) smoothed estimate (n, C) of a random walk (drift ``q`` per axis,
+    units²/s) seen through white noise (``r``) in samples ``z`` (n, C) at increasing times ``t`` (n,)."""
+    n = t.size
+    x_f, p_f, x_p, p_p = np.empty_like(z), np.empty_like(z), np.empty_like(z), np.empty_like(z)
+    x, p = z[0].copy(), r.copy()  # the first sample alone: its own value, its noise
+    x_f[0], p_f[0], x_p[0], p_p[0] = x, p, x, p
+    for i in range(1, n):
+        p = p + q * (t[i] - t[i - 1])
+        x_p[i], p_p[i] = x, p
+        k = p / (p + r)
+        x = x + k * (z[i] - x)
+        p = (1.0 - k) * p
+        x_f[i], p_f[i] = x, p
+    x_s = x_f.copy()
+    for i in range(n - 2, -1, -1):
+        g = p_f[i] / p_p[i + 1]
+        x_s[i] = x_f[i] + g * (x_s[i + 1] - x_p[i + 1])
+    return x_s
+
+
+def fuse_reference(root: Array, times_s: Array, point_offset: Array, ref_times_s: Array, ref_pos: Array, *,
+                   capture_times_s: Array | None = None, max_lag_s: float = 0.3,
+                   trusted: NDArray[np.bool_] | None = None) -> tuple[Array, ReferenceFit]:
+    """The root path ``root`` (F, 3) at ``times_s`` (F,) corrected by an external position stream of one body point
+    (``ref_pos`` (n, 3) arriving at ``ref_times_s``, in the root's axes and units; ``point_offset`` (F, 3): the
+    point's position relative to the root at each output time).
+
+    **When** each sample was taken: ``capture_times_s`` (n,) where the tracker stamped them (NaN where not: those
+    take the stamped samples' median latency); without any stamp, the latency is estimated (:func:`_estimate_lag`:
+    the lag leaving the least fast wiggle in the residual, horizontally over the ``trusted`` output frames, e.g.
+    those with a foot on the ground; vertically everywhere) — fragile where the inertial path itself is poor,
+    so a tracker that stamps its samples is the reliable way.
+
+    **Fusion** (complementary, the tracker for the low frequencies and the inertial path for the high ones): the
+    residual ``z`` = stream minus inertial point at the capture instants is the inertial path's error (a random
+    walk: it integrates velocity errors) plus the tracker's noise; a Rauch–Tung–Striebel smoother with both
+    variances estimated from ``z`` itself (:func:`_noise_model`) gives the correction at the samples, linearly
+    interpolated between them (a random walk's best estimate between two known points; dropouts and occlusions
+    bridged so) and held past the ends; the crossover frequency follows from the data, not a constant."""
+    t_ref = np.asarray(ref_times_s, np.float64)
+    p_ref = np.asarray(ref_pos, np.float64)
+    point = root + point_offset
+    if t_ref.size < 2:
+        return root.copy(), ReferenceFit(0.0, float("nan"), int(t_ref.size))
+    stamps = np.full(t_ref.size, np.nan) if capture_times_s is None else np.asarray(capture_times_s, np.float64)
+    stamped = np.isfinite(stamps)
+    if stamped.any():
+        lag = float(np.median(t_ref[stamped] - stamps[stamped]))
+        t_cap = np.where(stamped, stamps, t_ref - lag)
+    else:
+        order = np.argsort(t_ref, kind="stable")
+        trust = np.ones(times_s.size, bool) if trusted is None else np.asarray(trusted, bool)
+        lag = _estimate_lag(times_s, point, t_ref[order], p_ref[order], trust, max_lag_s)
+        t_cap = t_ref - lag
+    order = np.argsort(t_cap, kind="stable")
+    t_cap, p_ref = t_cap[order], p_ref[order]
+    inertial = _interp_rows(t_cap, times_s, point)
+    z = p_ref - inertial
+    q, r = _noise_model(t_cap, z)
+    smooth = _smooth_random_walk(t_cap, z, q, r)
+    fused = root + _interp_rows(times_s, t_cap, smooth)
+    rms = float(np.sqrt(np.mean(np.sum((z - smooth) ** 2, axis=-1))))
+    return fused, ReferenceFit(lag, rms, int(t_ref.size), bool(stamped.any()),
+                               tuple(float(x) for x in q), tuple(float(x) for x in np.sqrt(r)))

@@ -55,14 +55,21 @@ _TAGS = (b"HEAD", b"FRMS", b"META")
 
 
 def position_record(point: str, times_s: ArrayLike, pos_ned_m: ArrayLike, source: str = "tracker", *,
-                    path: str | None = None) -> dict:
-    """The ``position`` META value of a block of external position samples (checked: finite, (n, 3))."""
+                    capture_times_s: ArrayLike | None = None, path: str | None = None) -> dict:
+    """The ``position`` META value of a block of external position samples (checked: finite, (n, 3)); with the
+    tracker's own ``capture_times_s`` (n,) when it stamps its samples."""
     t = np.asarray(times_s, np.float64).reshape(-1)
     p = np.asarray(pos_ned_m, np.float64)
     if p.shape != (t.size, 3) or not (np.all(np.isfinite(t)) and np.all(np.isfinite(p))):
         raise TakeError(f"position samples need finite times (n,) and positions (n, 3), got {t.shape} and {p.shape}",
                         path=path)
-    return {"point": str(point), "source": str(source), "times_s": t.tolist(), "pos_ned_m": p.tolist()}
+    value = {"point": str(point), "source": str(source), "times_s": t.tolist(), "pos_ned_m": p.tolist()}
+    if capture_times_s is not None:
+        c = np.asarray(capture_times_s, np.float64).reshape(-1)
+        if c.shape != t.shape or not np.all(np.isfinite(c)):
+            raise TakeError(f"position capture times need {t.size} finite values, got {c.shape}", path=path)
+        value["capture_times_s"] = c.tolist()
+    return value
 
 
 def _checksum(tag: bytes, payload: bytes | memoryview) -> int:
@@ -186,11 +193,14 @@ class TakeWriter:
     def add_link_stats(self, stats: dict) -> None:
         self._meta("link", {"host_time_s": time.time(), **stats})
 
-    def append_positions(self, point: str, times_s: ArrayLike, pos_ned_m: ArrayLike, source: str = "tracker") -> None:
+    def append_positions(self, point: str, times_s: ArrayLike, pos_ned_m: ArrayLike, source: str = "tracker", *,
+                         capture_times_s: ArrayLike | None = None) -> None:
         """Record samples of an external position stream for one body point (a joint name), e.g. a camera
-        tracker: times (n,) on the take's clock (when they arrived; bake estimates the stream's latency) and
-        positions (n, 3) in NED metres (``docs/take-format.md``)."""
-        self._meta("position", position_record(point, times_s, pos_ned_m, source, path=str(self.path)))
+        tracker: times (n,) on the take's clock (when they arrived), positions (n, 3) in NED metres, and, when the
+        tracker stamps its samples, their capture instants (n,) on the take's clock (else bake estimates the
+        stream's latency; ``docs/take-format.md``)."""
+        self._meta("position", position_record(point, times_s, pos_ned_m, source, capture_times_s=capture_times_s,
+                                               path=str(self.path)))
     def add_battery(self, device: int, kind: str, battery_mv: int, charge: float, time_left_s: float,
                     host_time_s: float) -> None:
         """A device's battery report (``kind`` "reading", "low" or "brownout"), at the recorder's clock."""
@@ -279,6 +289,8 @@ class Take:
     recovered: bool = False
     #: external position streams: body point (joint name) → (times (n,) on the take's clock, NED metres (n, 3))
     positions: dict[str, tuple[NDArray[np.float64], NDArray[np.float64]]] = field(default_factory=dict)
+    #: their capture instants (n,) on the take's clock where the tracker stamped them (NaN where it did not)
+    position_capture_s: dict[str, NDArray[np.float64]] = field(default_factory=dict)
 
     @property
     def n_frames(self) -> int:
@@ -427,6 +439,9 @@ def _apply_meta(take: Take, record: dict) -> None:
         t, p = np.asarray(value["times_s"], np.float64), np.asarray(value["pos_ned_m"], np.float64).reshape(-1, 3)
         old_t, old_p = take.positions.get(str(value["point"]), (np.zeros(0), np.zeros((0, 3))))
         take.positions[str(value["point"])] = (np.concatenate([old_t, t]), np.concatenate([old_p, p]))
+        c = np.asarray(value.get("capture_times_s", np.full(t.size, np.nan)), np.float64).reshape(-1)
+        old_c = take.position_capture_s.get(str(value["point"]), np.full(old_t.size, np.nan))
+        take.position_capture_s[str(value["point"])] = np.concatenate([old_c, c])
     elif kind == "battery":
         take.battery.append(value)
     else:

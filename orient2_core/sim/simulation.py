@@ -189,10 +189,10 @@ def simulate_take(clip: str | os.PathLike[str] | Animation, out: str | os.PathLi
             writer.add_calibration(heading)  # supersedes the stance's own (same validity, later in the journal)
     if tracker is not None:  # the external reference point's stream, journalled beside the devices' (tracker.py)
         start = read_take(out).marks["capture_start"]
-        point, arrival, ned = tracker_stream(turned(anim, subject_heading_rad), start, tracker,
-                                             hold_s=min(1.0, clip_start_s))
+        point, arrival, ned, stamps = tracker_stream(turned(anim, subject_heading_rad), start, tracker,
+                                                     hold_s=min(1.0, clip_start_s))
         with TakeWriter.reopen(out) as writer:
-            writer.append_positions(point, arrival, ned, source="simulated tracker")
+            writer.append_positions(point, arrival, ned, source="simulated tracker", capture_times_s=stamps)
     return SimulatedCapture(anim, mapping, clip_start_s, summary, devices, heading)
 
 

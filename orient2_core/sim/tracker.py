@@ -4,8 +4,11 @@ tracker's own rate, latency, jitter, noise and dropouts, as the paper's "single 
 :func:`tracker_stream` samples the clip's point (forward kinematics, Y-up clip units → NED metres at the simulator's
 1.70 m subject scaling, heading 0: the clip's origin is the tracker's) every ``1 / rate_hz`` on the take's clock,
 adds white position noise, drops samples at random (``dropout``) and in one occlusion of ``occlusion_s`` in the
-middle of the clip, and stamps each with its arrival time: capture instant + ``latency_s`` + uniform jitter. The
-stream is journalled in the take (:meth:`orient2_core.body.take.TakeWriter.append_positions`) and fused at bake.
+middle of the clip, and stamps each with its arrival time: capture instant + ``latency_s`` + uniform jitter. Like
+real camera trackers (which report their own pipeline latency with every frame, e.g. OptiTrack's NatNet and
+Vicon's DataStream), it also stamps each sample's capture instant (``stamped``): arrival minus the latency it
+knows of (``latency_s``), so the stamp misses only the transport jitter it cannot see. The stream is journalled
+in the take (:meth:`orient2_core.body.take.TakeWriter.append_positions`) and fused at bake.
 """
 
 from __future__ import annotations
@@ -26,7 +29,8 @@ __all__ = ["TrackerSpec", "tracker_stream"]
 @dataclass(frozen=True)
 class TrackerSpec:
     """The simulated tracker: ``point`` (joint name; None = the layout's pelvis), its rate, latency and jitter
-    (s), noise (m, per axis), random dropout probability and one occlusion (s) mid-clip."""
+    (s), noise (m, per axis), random dropout probability, one occlusion (s) mid-clip, and whether it stamps its
+    samples' capture instants (``stamped``; else bake estimates the latency)."""
 
     point: str | None = None
     rate_hz: float = 30.0
@@ -35,13 +39,16 @@ class TrackerSpec:
     noise_m: float = 0.004
     dropout: float = 0.05
     occlusion_s: float = 0.5
+    stamped: bool = True
     seed: int = 0
 
 
 def tracker_stream(clip: Animation, clip_start_s: float, spec: TrackerSpec,
-                   hold_s: float = 1.0) -> tuple[str, NDArray[np.float64], NDArray[np.float64]]:
-    """(point, arrival times (n,) on the take's clock, positions (n, 3) NED metres) of ``clip`` played from
-    ``clip_start_s`` (its first frame held for ``hold_s`` before that)."""
+                   hold_s: float = 1.0) -> tuple[str, NDArray[np.float64], NDArray[np.float64],
+                                                 NDArray[np.float64] | None]:
+    """(point, arrival times (n,) on the take's clock, positions (n, 3) NED metres, capture stamps (n,) on the
+    take's clock or None when not ``spec.stamped``) of ``clip`` played from ``clip_start_s`` (its first frame held
+    for ``hold_s`` before that)."""
     point = spec.point or suggest_layout(clip.skeleton)["pelvis"]
     joint = clip.skeleton.index(point)
     pos, _ = clip.forward_kinematics()
@@ -58,4 +65,5 @@ def tracker_stream(clip: Animation, clip_start_s: float, spec: TrackerSpec,
     mid = clip.duration_s / 2
     keep &= ~((t_clip > mid - spec.occlusion_s / 2) & (t_clip < mid + spec.occlusion_s / 2))
     arrival = clip_start_s + t_clip + spec.latency_s + rng.uniform(0.0, spec.jitter_s, t_clip.size)
-    return point, arrival[keep], ned[keep]
+    stamps = arrival[keep] - spec.latency_s if spec.stamped else None
+    return point, arrival[keep], ned[keep], stamps
