@@ -313,6 +313,41 @@ def test_the_trunk_bends_between_tracked_pelvis_and_chest(bvh_clips):
         Poser(sk, cal, bend="curly")
 
 
+def test_the_anatomical_bend_shares_each_axis_by_the_spines_range_of_motion(bvh_clips):
+    """bend="anatomical": a chest device turned about one body axis from the rest stance; the untracked lower back
+    and spine turn about that same axis, the chest lands exactly on its device, and the shares follow the spine's
+    ranges of motion (White & Panjabi): axial twist is mostly thoracic (the lower back takes less of it than by
+    length), flexion mostly lumbar (the lower back takes more of flexion than of twist)."""
+    src = read_bvh(bvh_clips[0])
+    sk, mapping = src.skeleton, suggest_mapping(src.skeleton)
+    joints = mapping.joint_indices(sk)
+    rest = Animation.rest(sk)
+    cal = calibrate(sk, mapping, _devices(rest, joints, quat.identity((15,)), 0.0)[:1])
+    chest = sk.index(mapping.joints[next(d for d, r in mapping.roles.items() if r == "chest")])
+    lb, sp = sk.index("LowerBack"), sk.index("Spine")
+    share = {}
+    r = sk.rest_positions()
+    up = (r[chest] - r[0]) / np.linalg.norm(r[chest] - r[0])  # the twist axis: the spine's own rest direction
+    left = np.array([1.0, 0.0, 0.0]) - up[0] * up
+    left /= np.linalg.norm(left)
+    for name, axis in (("flexion", left), ("lateral", np.cross(up, left)), ("twist", up)):
+        bent = rest.rotations.copy()
+        bent[0, chest] = quat.from_axis_angle(axis, np.radians(30.0))
+        q = _devices(Animation(sk, bent, rest.translations, 60.0), joints, quat.identity((15,)), 0.0)
+        rot, _ = pose(sk, cal, q, bend="anatomical")
+        _, world = Animation(sk, rot, rest.translations, 60.0).forward_kinematics()
+        assert quat.angle_between(world[0, chest], quat.multiply(world[0, 0], bent[0, chest])) < 1e-9  # exact
+        rv = quat.to_rotvec(rot[0, [lb, sp, chest]])
+        np.testing.assert_allclose(np.cross(rv, axis), 0.0, atol=1e-9)  # each bone about the same body axis
+        angles = np.degrees(rv @ np.asarray(axis))
+        assert np.all(angles > -1e-9) and abs(angles.sum() - 30.0) < 1e-9  # shares add up to the whole
+        share[name] = angles / 30.0
+    by_length, _ = pose(sk, cal, q, bend="length")
+    length_lb = np.degrees(quat.angle_between(by_length[0, lb], quat.identity())) / 30.0
+    assert share["twist"][0] < 0.6 * length_lb and share["twist"][0] < share["flexion"][0]
+    assert share["lateral"][0] < share["flexion"][0]
+
+
 def test_heading_and_strap_yaws_from_a_second_pose_in_a_simulated_take(bvh_clips, tmp_path):
     """The subject faces 115° west of north, its 15 straps sit at random mounting rotations (any yaw, well past
     ±90°); after the stance it lowers its arms for 2 s (second_stance): the take's heading calibration finds the

@@ -25,7 +25,11 @@ its local rotation from the stance pose (identity when the stance is the rest po
 the untracked joints between two tracked ones on the chains below the chest and head devices (lower back, spine,
 neck) share the tracked joint's rotation relative to the one below it, as a real spine bends: the bone below each
 turns by the part of that relative rotation's deviation from the stance that its middle's place along the chain
-gives (``bend="length"``, the default; ``"uniform"``: equal shares; ``"stiff"``: no bending, the old rule).
+gives (``bend="length"``, the default; ``"uniform"``: equal shares; ``"stiff"``: no bending, the old rule;
+``"anatomical"``: per axis — flexion/extension about the body's left-right axis, lateral bending about its forward
+axis, axial twist about the chain's own direction — by the spine's cumulative range of motion per vertebral level
+up to the bone's middle, the levels placed along the trunk by height from the pelvis joint (L5/S1) to the head
+joint (C0/C1): twist goes mostly to the thoracic joints, flexion mostly to the lumbar ones; ``_SPINE_REGIONS``).
 Missing device data holds the device's last valid sample (the first valid one before any arrives) and is flagged
 per joint; a device never heard from leaves its joint following its parent like an unmapped one (flagged). The
 root keeps the stance root position here; :mod:`orient2_core.body.root_motion` moves it by the feet.
@@ -39,6 +43,7 @@ a few small array products whatever the joint count: :meth:`Poser.pose_frame` fo
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass, field
 
@@ -254,9 +259,41 @@ def calibrate(
                        np.asarray(trans, np.float64), spread, error, int(q.shape[0]), valid_from_s)
 
 
-#: How the untracked trunk joints between two tracked ones share their relative rotation: by bone length,
-#: uniformly, or not at all ("stiff": they keep their stance rotations).
-BEND_MODES = ("length", "uniform", "stiff")
+#: How the untracked trunk joints between two tracked ones share their relative rotation: per axis by the spine's
+#: anatomical range of motion ("anatomical"), by bone length, uniformly, or not at all ("stiff": they keep their
+#: stance rotations).
+BEND_MODES = ("length", "uniform", "stiff", "anatomical")
+#: The presacral spine's motion segments, bottom (L5/S1) to top (C0/C1), with their representative ranges of
+#: motion in degrees — flexion + extension, lateral bending (one side), axial rotation (one side) — from White &
+#: Panjabi, *Clinical Biomechanics of the Spine* (2nd ed., 1990), representative values per level; and the regions'
+#: lengths (cm: lumbar 18, thoracic 28, cervical 12.5, Gray's Anatomy) that place the levels along the trunk.
+_SPINE_REGIONS = (
+    (18.0, ((17, 3, 1), (16, 6, 2), (15, 8, 2), (14, 6, 2), (12, 6, 2))),  # L5/S1 … L1/L2
+    (28.0, ((12, 8, 2), (12, 9, 2), (9, 7, 2), (6, 6, 4), (6, 6, 7), (6, 6, 8), (5, 6, 8), (4, 6, 8),  # T12/L1 …
+            (4, 6, 8), (4, 6, 8), (4, 6, 8), (4, 6, 9))),  # … T1/T2
+    (12.5, ((9, 4, 2), (17, 7, 6), (20, 8, 7), (20, 11, 7), (15, 11, 7), (10, 10, 3), (20, 5, 40), (25, 5, 5))),
+)  # C7/T1 … C1/C2, C0/C1
+
+
+def _spine_cumulative() -> tuple[Array, Array]:
+    """Cumulative range of motion (flexion, lateral bending, axial rotation) along the presacral spine: cell edges
+    (E,) as fractions of its length from L5/S1 (0) to C0/C1 (1), and the cumulative degrees (E, 3) at them, each
+    level's range spread over the cell halfway to its neighbours (a smooth, monotone profile)."""
+    positions, rom, start = [], [], 0.0
+    total = sum(length for length, _ in _SPINE_REGIONS)
+    for length, levels in _SPINE_REGIONS:
+        for i, level in enumerate(levels):  # the discs evenly spaced over the region, the first at its bottom
+            positions.append((start + length * i / len(levels)) / total)
+            rom.append(level)
+        start += length
+    positions[-1] = 1.0  # C0/C1 at the top (the skull)
+    p = np.array(positions)
+    edges = np.concatenate([[0.0], (p[1:] + p[:-1]) / 2, [1.0]])
+    cum = np.concatenate([np.zeros((1, 3)), np.cumsum(np.array(rom, np.float64), axis=0)])
+    return edges, cum
+
+
+_SPINE_EDGES, _SPINE_CUM = _spine_cumulative()
 #: The layout roles whose chain down to the tracked joint below bends (the spine below the chest, the neck below
 #: the head); limbs' untracked joints (clavicles, toes) follow their parents.
 BEND_ROLES = ("chest", "head")
@@ -272,6 +309,58 @@ def _trunk_ends(skeleton: Skeleton, mapping: Mapping) -> frozenset[int]:
             return frozenset()
         names = {layout[r] for r in BEND_ROLES} & set(mapping.joints.values())
     return frozenset(skeleton.index(n) for n in names)
+
+
+def _trunk_span(skeleton: Skeleton) -> tuple[int, int] | None:
+    """(pelvis, head) joints of the suggested layout when the head descends from the pelvis (the spine's ends for
+    the anatomical bend), else None."""
+    try:
+        layout = suggest_layout(skeleton)
+    except MappingError:
+        return None
+    pelvis, head = skeleton.index(layout["pelvis"]), skeleton.index(layout["head"])
+    j = head
+    while j >= 0 and j != pelvis:
+        j = int(skeleton.parents[j])
+    return (pelvis, head) if j == pelvis else None
+
+
+def _anatomical_weights(skeleton: Skeleton, span: tuple[int, int] | None, anchor: int, chain: list[int],
+                        length_c: Array) -> Array:
+    """(k, 3, 3) matrices ``M_i`` sharing a rotation vector (anchor frame) among the bones below ``u_1 … u_k``
+    (``chain[:-1]``) per anatomical axis: the bone's middle placed along the spine by its rest height between the
+    span's pelvis (L5/S1) and head (C0/C1), and each axis (flexion about the body's left-right axis, lateral bending
+    about its forward axis, axial rotation about the chain's own direction) turning by the spine's cumulative range
+    of motion up to there, as a fraction of the whole chain's (``_SPINE_REGIONS``). Where the span is unknown or an
+    axis has no range over the chain, the bone-length fractions ``length_c`` (k,)."""
+    rest = skeleton.rest_positions()
+    up = rest[chain[-1]] - rest[anchor]
+    twist = up / np.linalg.norm(up) if np.linalg.norm(up) > 0 else np.array([0.0, 1.0, 0.0])
+    lateral = np.array([1.0, 0.0, 0.0]) - twist[0] * twist  # model +X: the subject's left (frames.py)
+    lateral = lateral / np.linalg.norm(lateral) if np.linalg.norm(lateral) > 1e-9 else np.array([0.0, 0.0, 1.0])
+    basis = np.stack([lateral, np.cross(twist, lateral), twist], axis=1)  # columns: flexion, lateral bend, twist
+    fractions = np.repeat(np.asarray(length_c, np.float64)[:, None], 3, axis=1)
+    if span is not None:
+        lo, hi = rest[span[0], 1], rest[span[1], 1]
+        if hi - lo > 0:
+            mids = [(rest[a, 1] + rest[b, 1]) / 2 for a, b in itertools.pairwise(chain)]
+            at = np.clip((np.array([rest[anchor, 1], *mids, rest[chain[-1], 1]]) - lo) / (hi - lo), 0.0, 1.0)
+            cum = np.stack([np.interp(at, _SPINE_EDGES, _SPINE_CUM[:, c]) for c in range(3)], axis=1)
+            whole = cum[-1] - cum[0]
+            ok = whole > 1e-9
+            fractions[:, ok] = (cum[1:-1, ok] - cum[0, ok]) / whole[ok]
+    return np.einsum("ia,ka,ja->kij", basis, fractions, basis)
+
+
+def _share_per_axis(dev: Array, plan: _Plan) -> Array:
+    """The bending rows' rotations (..., E, 4) for the anatomical bend: each chain's deviations ``D`` (..., E, 4)
+    as rotation vectors, each row's cumulative part ``E_i = exp(M_i log D)``, and the row's own rotation
+    ``E_(i-1)* ⊗ E_i`` (per-axis shares do not commute, so each bone turns by the difference of cumulative parts;
+    the tracked joint's ``M`` is the identity, so it lands exactly on its device)."""
+    cumulative = quat.from_rotvec(np.einsum("eab,...eb->...ea", plan.bend_axes, quat.to_rotvec(dev)))
+    previous = np.where(plan.bend_prev[:, None] >= 0, cumulative[..., np.maximum(plan.bend_prev, 0), :],
+                        quat.identity())
+    return quat.multiply(quat.conjugate(previous), cumulative)
 
 
 def _power(q: Array, t: Array) -> Array:
@@ -333,6 +422,8 @@ class _Plan:
         Stored per bending joint: its index (``bend_joints``), its chain's column in ``joints`` (``bend_column``),
         ``w`` (``bend_weights``), and the matrices of ``X ↦ D`` (``bend_dev``) and ``D^w ↦ L`` (``bend_out``)."""
         rows: list[tuple[int, int, float, Array, Array]] = []
+        axes_rows: list[Array] = []
+        prev_rows: list[int] = []
         column = {int(j): c for c, j in enumerate(self.joints)}
         taken: set[int] = set()
         for j in sorted(bend_ends):
@@ -355,6 +446,10 @@ class _Plan:
                 s_at = np.concatenate([[0.0], np.cumsum(lengths)])
                 c_at = (s_at[1:-1] + s_at[2:]) / (2.0 * s_at[-1])
             weights = np.diff(np.concatenate([[0.0], c_at, [1.0]]))
+            if bend == "anatomical":
+                axes = _anatomical_weights(skeleton, _trunk_span(skeleton), p, chain, c_at)
+                axes_rows.extend([*axes, np.eye(3)])
+                prev_rows.extend(len(rows) + i - 1 if i else -1 for i in range(len(chain)))
             prefix = quat.identity()
             x_stance = quat.identity()
             for c in chain:
@@ -370,6 +465,9 @@ class _Plan:
         self.bend_weights = np.array([r[2] for r in rows])
         self.bend_dev = np.array([r[3] for r in rows]).reshape(-1, 4, 4)
         self.bend_out = np.array([r[4] for r in rows]).reshape(-1, 4, 4)
+        # anatomical bend only: per row the cumulative per-axis share (3, 3) and the previous row of its chain
+        self.bend_axes = np.array(axes_rows).reshape(-1, 3, 3) if bend == "anatomical" else None
+        self.bend_prev = np.array(prev_rows, np.int64)
 
 
 def _conj_left_table() -> tuple[NDArray[np.int64], Array]:
@@ -439,7 +537,7 @@ class Poser:
         local[..., plan.joints, :] = np.einsum("jab,...jb->...ja", plan.between, relative)
         if plan.bend_joints.size:  # the trunk bends along its untracked joints (_Plan._bend_chains)
             dev = np.matmul(plan.bend_dev, relative[..., plan.bend_column, :, None])[..., 0]
-            bent = _power(dev, plan.bend_weights)[..., None]
+            bent = (_power(dev, plan.bend_weights) if plan.bend_axes is None else _share_per_axis(dev, plan))[..., None]
             local[..., plan.bend_joints, :] = np.matmul(plan.bend_out, bent)[..., 0]
         flags = np.zeros(local.shape[:-1], bool)
         flags[..., plan.joints] = missing[..., plan.devices]
