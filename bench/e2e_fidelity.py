@@ -24,7 +24,9 @@ from the last railed gyro sample of each saturation episode until that segment i
 simulation's real-time ratio (simulated seconds / wall seconds, 15 devices, un-paced full chain). Goals
 (issue 10), every clip, 1 % packet loss:
 rotation on plausible samples mean ≤ 2°, p95 ≤ 6°; hips path mean and end ≤ 5 % of the path on clips that
-travel (hips end ≥ 1.5 m from their start: walks, runs); skate ≤ 2 cm per step; floor ≤ 1 cm; torso ≤ 3° mean;
+travel (hips end ≥ 1.5 m from their start: walks, runs); skate ≤ 2 cm per step (on the plausible steps: the
+pelvis and leg segments plausible over the whole step, when there are any; the raw figure beside it); floor ≤ 1 cm;
+torso ≤ 3° mean;
 and with a simulated tracker on the hips fused (``sim.tracker``: 30 Hz, 50 ms latency + ≤ 5 ms jitter, 4 mm noise,
 5 % dropouts, a 0.5 s occlusion, its capture instants stamped; row "ours + reference point") hips path mean ≤ 2 cm;
 row "+ reference, unstamped": the same stream without stamps, its latency estimated at bake (no goal: shown to
@@ -78,6 +80,9 @@ GOAL_SKATE_CM, GOAL_FLOOR_CM, GOAL_TORSO_DEG = 2.0, 1.0, 3.0
 GOAL_REFERENCE_CM = 2.0
 #: a clip "travels" (walks, runs: the path goal applies) when its hips end this far (m) from where they started.
 TRAVEL_M = 1.5
+#: the segments whose orientations place the feet: a planted step counts as plausible (skate goal) when all of
+#: them are plausible over the whole step
+LEG_ROLES = ("pelvis", "left_thigh", "left_shin", "left_foot", "right_thigh", "right_shin", "right_foot")
 #: a source foot is planted while its lowest sole point is this close to the floor (m) and this slow (m/s).
 PLANTED_HEIGHT_M, PLANTED_SPEED_M_S, PLANTED_MIN_S = 0.03, 0.3, 0.1
 #: a gyro sample within this fraction of its range counts as railed (saturation recovery figure).
@@ -256,6 +261,10 @@ def run_clip(path: Path, loss: float, seed: int, workdir: Path) -> dict:
     rows = {"ours": {**fidelity(clip, baked, cap.mapping).as_dict(), **motion_metrics(clip, baked, soles, steps,
                                                                                        torso)}}
     keep, peak_dps = plausible_samples(clip, cap.mapping)
+    legs = [list(cap.mapping.joint_indices(clip.skeleton)).index(clip.skeleton.index(layout[r]))
+            for r in LEG_ROLES if clip.skeleton.index(layout[r]) in cap.mapping.joint_indices(clip.skeleton)]
+    plausible_steps = [st for st in steps if keep[st[1]:st[2] + 1][:, legs].all()]
+    skate_plausible = foot_slide_cm(baked, soles, plausible_steps, unit_m)
     plausible = fidelity(clip, baked, cap.mapping, keep).as_dict() if keep.any() else rows["ours"]
     if not keep.all() and keep.any():
         rows["ours, plausible samples"] = plausible
@@ -277,7 +286,7 @@ def run_clip(path: Path, loss: float, seed: int, workdir: Path) -> dict:
     goals = {"rotation": plausible["rot_mean_deg"] <= GOAL_MEAN_DEG and plausible["rot_p95_deg"] <= GOAL_P95_DEG,
              "path": (not travels) or (ours["path_mean_pct"] <= 100 * GOAL_PATH_FRACTION
                                        and ours["path_end_pct"] <= 100 * GOAL_PATH_FRACTION),
-             "skate": not ours["skate_cm_per_step"] > GOAL_SKATE_CM,
+             "skate": not (skate_plausible if plausible_steps else ours["skate_cm_per_step"]) > GOAL_SKATE_CM,
              "floor": ours["floor_penetration_cm"] <= GOAL_FLOOR_CM,
              "torso": ours["torso_mean_deg"] <= GOAL_TORSO_DEG,
              "reference": rows["ours + reference point"]["path_mean_cm"] <= GOAL_REFERENCE_CM}
@@ -286,6 +295,7 @@ def run_clip(path: Path, loss: float, seed: int, workdir: Path) -> dict:
             "loss_measured": round(cap.summary.loss_fraction, 5), "simulate_s": round(sim_s, 2),
             "simulated_s": round(simulated_s, 2), "realtime_ratio": round(simulated_s / sim_s, 2),
             "steps": len(steps), "source_skate_cm_per_step": round(foot_slide_cm(clip, soles, steps, unit_m), 2),
+            "plausible_steps": len(plausible_steps), "skate_plausible_cm_per_step": round(skate_plausible, 2),
             "saturation_episodes": len(recovery),
             "recovery_median_s": round(float(np.median(recovery)), 3) if recovery else None,
             "recovery_max_s": round(float(np.max(recovery)), 3) if recovery else None,
@@ -354,7 +364,9 @@ def main(argv: list[str] | None = None) -> int:
                   f"{'met' if not missed else 'NOT met: ' + ', '.join(missed)}")
             ours_m = r["methods"]["ours"]
             print(f"{'':<26} path {ours_m['path_m']:.2f} m ({ours_m['travel_m']:.2f} m start to end), "
-                  f"{r['steps']} planted steps (the source's own slide {r['source_skate_cm_per_step']:.2f} cm/step); "
+                  f"{r['steps']} planted steps (the source's own slide {r['source_skate_cm_per_step']:.2f} cm/step; "
+                  f"{r['plausible_steps']} with the leg segments plausible: skate "
+                  f"{r['skate_plausible_cm_per_step']:.2f} cm/step); "
                   f"{rec}; loss {r['loss_measured']:.2%}; simulated {r['simulated_s']:.1f} s in "
                   f"{r['simulate_s']:.1f} s = {r['realtime_ratio']:.1f}x real time; source peak "
                   f"{r['peak_segment_dps']} °/s; reference latency {r['reference_lag_ms']['stamped']} ms stamped, "
