@@ -212,3 +212,17 @@ def test_live_anchoring_pulls_a_drifting_stream_back(skeleton):
     err_free = np.linalg.norm((free - anim.translations[:, 0])[:, [0, 2]], axis=1).mean() * unit
     err = np.linalg.norm((np.array(out) - anim.translations[:, 0])[:, [0, 2]], axis=1).mean() * unit
     assert err < 0.03 and err_free > 0.3  # the default gain (0.5) at 30 Hz
+    # a tracker 100 ms late on a 3 m/s run: compared with where the root was at the capture instant (age_s), the
+    # pull stays right; taken as if fresh, it drags the root back toward where the body was 30 cm ago
+    anim = locomotion(skeleton, "run")
+    late = 6  # frames at 60 Hz
+    errs = {}
+    for age in (0.0, late / anim.rate_hz):
+        rm = RootMotion(skeleton, anim.rotations[0], anim.translations[0], anim.rate_hz)
+        out = []
+        for f, r in enumerate(anim.rotations):
+            out.append(rm.step(r))
+            if f % 2 == 0 and f >= late:
+                rm.anchor(anim.translations[f - late, 0], age_s=age)
+        errs[age] = np.linalg.norm((np.array(out) - anim.translations[:, 0])[:, [0, 2]], axis=1).mean() * unit
+    assert errs[late / anim.rate_hz] < 0.06 and errs[late / anim.rate_hz] < 0.3 * errs[0.0], errs

@@ -262,6 +262,9 @@ class RootMotion:
     write ``root`` into the root joint's translation. :meth:`reset` puts the root back at a position.
     """
 
+    #: how far back (s) :meth:`anchor` can compare a late tracker sample with the root's own path
+    HISTORY_S = 0.5
+
     def __init__(self, skeleton: Skeleton, stance_rotations: ArrayLike, stance_translations: ArrayLike,
                  rate_hz: float, *, params: RootMotionParams | None = None, soles: Soles | None = None) -> None:
         self.skeleton = skeleton
@@ -274,6 +277,7 @@ class RootMotion:
         self._g = self.params.gravity_m_s2 / unit
         self.floor_y = _floor_y(skeleton, self.soles, np.asarray(stance_rotations, np.float64), self._trans)
         self._window: deque[Array] = deque(maxlen=max(1, round(self.params.speed_window_s * self.rate_hz)))
+        self._history: deque[Array] = deque(maxlen=max(1, round(self.HISTORY_S * self.rate_hz)) + 1)
         self.reset(self._trans[0])
 
     def reset(self, position: ArrayLike) -> None:
@@ -284,14 +288,24 @@ class RootMotion:
         self._vel = np.zeros(2)
         self._vy = 0.0
         self._window.clear()
+        self._history.clear()
 
-    def anchor(self, point_position: ArrayLike, point_offset: ArrayLike = (0.0, 0.0, 0.0), gain: float = 0.5) -> None:
-        """Live reference point: one sample of an external tracker for a body point (model axes and units, taken at
-        the last :meth:`step`'s instant; ``point_offset`` the point's position relative to the root then) pulls the
+    def anchor(self, point_position: ArrayLike, point_offset: ArrayLike = (0.0, 0.0, 0.0), gain: float = 0.5,
+               age_s: float = 0.0) -> None:
+        """Live reference point: one sample of an external tracker for a body point (model axes and units, taken
+        ``age_s`` before the last :meth:`step`'s instant — its capture stamp's age, e.g. the latency the tracker
+        reports; up to ``HISTORY_S``; ``point_offset`` the point's position relative to the root then) pulls the
         root's horizontal position ``gain`` of the way toward it — a complementary filter: the feet give the
-        detail, the tracker the place. (Bake fuses the whole stream instead, latency estimated.)"""
+        detail, the tracker the place. The sample is compared with the root where it was at the capture instant
+        (the filter keeps its recent path), so a late tracker does not drag the root back along its own path; the
+        correction then moves the present root and the kept path alike. (Bake fuses the whole stream instead.)"""
         target = np.asarray(point_position, np.float64) - np.asarray(point_offset, np.float64)
-        self.position[[0, 2]] += float(gain) * (target[[0, 2]] - self.position[[0, 2]])
+        back = min(max(0, round(float(age_s) * self.rate_hz)), len(self._history) - 1)
+        then = self._history[-1 - back] if self._history else self.position
+        shift = float(gain) * (target[[0, 2]] - then[[0, 2]])
+        self.position[[0, 2]] += shift
+        for past in self._history:
+            past[[0, 2]] += shift
 
     def step(self, rotations: ArrayLike) -> Array:
         """The root position (3,) for the next frame's local rotations (J, 4); :attr:`contacts` says which feet
@@ -323,6 +337,7 @@ class RootMotion:
             y, self._vy = lowest_now, max(self._vy, 0.0)
         self.position[1] = y
         self._prev, self._prev_idx = rel, idx
+        self._history.append(self.position.copy())
         return self.position.copy()
 
 
