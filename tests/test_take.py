@@ -93,6 +93,36 @@ def test_network_frames_are_journaled_as_received(tmp_path):
     assert np.array_equal(take.quats_raw[~missing], q[~missing]) and np.array_equal(take.frame_numbers, fn)
 
 
+def test_blocks_written_together_are_the_bytes_of_one_call_per_block(tmp_path, monkeypatch):
+    """The journal thread hands a backlog of frame blocks to ``append_network_blocks`` at once: the file must be the
+    one ``append_network_frames`` per block writes (one FRMS record per block, byte for byte)."""
+    monkeypatch.setattr(time, "time", lambda: 1.0e9)  # the header's creation time
+    fn, host, sample, q, missing, frame_t = _frames(40)
+    sample[missing] = np.nan
+    frames = [Frame(int(fn[i]), float(host[i]), float(frame_t[i]), IDS, sample[i], q[i],
+                    tuple(d for d, m in zip(IDS, missing[i], strict=True) if m)) for i in range(40)]
+    blocks = [frames[0:3], frames[3:4], [], frames[4:21], frames[21:40]]
+    for dtype in ("int16", "float64"):
+        one, many = tmp_path / f"one-{dtype}.o2take", tmp_path / f"many-{dtype}.o2take"
+        with TakeWriter(one, IDS, rate_hz=64.0, quat_dtype=dtype) as w:
+            for b in blocks:
+                w.append_network_frames(b)
+        with TakeWriter(many, IDS, rate_hz=64.0, quat_dtype=dtype) as w:
+            w.append_network_blocks(blocks)
+            assert w.n_frames == 40
+        assert many.read_bytes() == one.read_bytes()
+        assert read_take(many).n_frames == 40 and read_take(many).missing.sum() == missing.sum() > 0
+    # A block of int16 wire quaternions among float ones keeps its own storage, as one call per block would.
+    wire = [Frame(f.number, f.host_time_s, f.frame_time_s, IDS, f.sample_time_s, quat.encode_int16(np.nan_to_num(
+        f.quat, nan=0.5)), f.missing) for f in frames[3:6]]
+    mixed = [frames[0:3], wire]
+    for name, write in (("one", lambda w: [w.append_network_frames(b) for b in mixed]),
+                        ("many", lambda w: w.append_network_blocks(mixed))):
+        with TakeWriter(tmp_path / f"{name}-mixed.o2take", IDS, rate_hz=64.0) as w:
+            write(w)
+    assert (tmp_path / "many-mixed.o2take").read_bytes() == (tmp_path / "one-mixed.o2take").read_bytes()
+
+
 def _write(path: Path, n_blocks: int) -> list[int]:
     """A take of ``n_blocks`` blocks of 4 frames; returns the byte offset where each block record ends."""
     ends = []

@@ -26,7 +26,7 @@ import struct
 import time
 import warnings
 import zlib
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -68,6 +68,11 @@ def position_record(point: str, times_s: ArrayLike, pos_ned_m: ArrayLike, source
 def _checksum(tag: bytes, payload: bytes | memoryview) -> int:
     """A record's CRC-32: over its tag, then its payload."""
     return zlib.crc32(payload, zlib.crc32(tag))
+
+
+def _record_bytes(tag: bytes, payload: bytes) -> bytes:
+    """One record as written: tag, payload length, CRC-32, payload."""
+    return _RECORD.pack(tag, len(payload), _checksum(tag, payload)) + payload
 
 
 class TakeRecoveryWarning(UserWarning):
@@ -156,10 +161,11 @@ class TakeWriter:
         self.close()
 
     def _record(self, tag: bytes, payload: bytes) -> None:
+        self._write(_record_bytes(tag, payload))
+
+    def _write(self, data: bytes) -> None:
         if self._fd is None:
             raise TakeError("the take is closed", path=str(self.path))
-        crc = _checksum(tag, payload)
-        data = _RECORD.pack(tag, len(payload), crc) + payload
         view = memoryview(data)
         while view:
             view = view[os.write(self._fd, view):]
@@ -216,31 +222,63 @@ class TakeWriter:
         miss = np.zeros((n, d), bool) if missing is None else np.asarray(missing, bool).reshape(n, d)
         if n == 0:
             return
+        self._write_blocks(self._encode(fn, host, sample, q, miss, frame_t), [n])
+
+    def _encode(self, fn: NDArray, host: NDArray, sample: NDArray, q: NDArray, miss: NDArray,
+                frame_t: ArrayLike) -> NDArray:
+        """The packed frame records (``_frame_dtype``) of checked arrays."""
         if q.dtype != np.int16:
             q = np.where(miss[..., None] | ~np.isfinite(q), quat.identity(), q)
             if self.quat_dtype == "int16":
                 q = quat.encode_int16(q)
-        rec = np.empty(n, _frame_dtype(d, _QUAT_CODES[self.quat_dtype]))
+        rec = np.empty(fn.shape[0], _frame_dtype(len(self.device_ids), _QUAT_CODES[self.quat_dtype]))
         rec["frame"], rec["host_time_s"], rec["frame_time_s"] = fn, host, frame_t
         rec["sample_time_s"], rec["quat"], rec["missing"] = sample, q, miss
-        self._record(b"FRMS", _BLOCK.pack(n, d, _QUAT_CODES[self.quat_dtype], 0) + rec.tobytes())
-        self.n_frames += n
+        return rec
+
+    def _write_blocks(self, rec: NDArray, sizes: list[int]) -> None:
+        """One ``FRMS`` record per block of ``sizes`` consecutive frames of ``rec``, handed to the OS in one write."""
+        d, code = len(self.device_ids), _QUAT_CODES[self.quat_dtype]
+        parts, start = [], 0
+        for n in sizes:
+            parts.append(_record_bytes(b"FRMS", _BLOCK.pack(n, d, code, 0) + rec[start:start + n].tobytes()))
+            start += n
+        self._write(b"".join(parts))
+        self.n_frames += start
         if time.monotonic() - self._last_sync >= self.fsync_interval_s:
             self.sync()
 
     def append_network_frames(self, frames: Iterable[Any]) -> None:
         """Append :class:`orient2_core.host.network.Frame` objects (anything with ``number``, ``host_time_s``,
         ``frame_time_s``, ``devices``, ``sample_time_s``, ``quat`` and ``present``) as one block."""
-        frames = list(frames)
+        self.append_network_blocks([list(frames)])
+
+    def append_network_blocks(self, blocks: Sequence[Sequence[Any]]) -> None:
+        """Append several blocks of network frames (:meth:`append_network_frames`), one ``FRMS`` record each,
+        the same bytes as one call per block; encoded together and written at once (a writer that fell behind)."""
+        blocks = [b for b in blocks if len(b)]
+        frames = [f for b in blocks for f in b]
         if not frames:
             return
         for f in frames:
             if tuple(f.devices) != self.device_ids:
                 raise TakeError(f"frame {f.number} has devices {list(f.devices)}, the take {list(self.device_ids)}",
                                 path=str(self.path))
-        self.append_frames([f.number for f in frames], [f.host_time_s for f in frames],
-                           np.stack([f.sample_time_s for f in frames]), np.stack([f.quat for f in frames]),
-                           ~np.stack([f.present for f in frames]), [f.frame_time_s for f in frames])
+        quats = [f.quat for f in frames]
+        if len(blocks) > 1 and len({np.asarray(q).dtype for q in quats}) > 1:  # each block keeps its own dtype
+            for b in blocks:
+                self.append_network_blocks([b])
+            return
+        n, d = len(frames), len(self.device_ids)
+        q = np.stack(quats)
+        if q.shape != (n, d, 4):
+            raise TakeError(f"quats must have shape ({n}, {d}, 4), got {q.shape}", path=str(self.path))
+        sample = np.stack([f.sample_time_s for f in frames]).astype("<f8", copy=False).reshape(n, d)
+        miss = ~np.stack([f.present for f in frames]).reshape(n, d)
+        numbers = np.array([f.number for f in frames], "<i8")
+        host = np.array([f.host_time_s for f in frames], "<f8")
+        rec = self._encode(numbers, host, sample, q, miss, np.array([f.frame_time_s for f in frames], "<f8"))
+        self._write_blocks(rec, [len(b) for b in blocks])
 
     def sync(self) -> None:
         """Force everything written so far to disk."""

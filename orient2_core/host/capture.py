@@ -35,6 +35,7 @@ from __future__ import annotations
 import atexit
 import contextlib
 import enum
+import itertools
 import os
 import queue
 import sys
@@ -87,23 +88,38 @@ class Event:
     summary: TakeSummary | None = None
 
 
-@dataclass
 class LinkCounters:
-    """Frames and device samples seen (``heard`` per device, in capture order)."""
+    """Frames and device samples seen (``heard`` per device, in capture order). :meth:`add` keeps each frame's
+    presence row and sums them a block at a time (and whenever a figure is read): a frame costs a list append."""
 
-    n_devices: int
-    frames: int = 0
-    frames_lost: int = 0
-    heard: NDArray[np.int64] = field(default=None)  # type: ignore[assignment]
+    _FOLD = 256  # rows summed at once
 
-    def __post_init__(self) -> None:
-        if self.heard is None:
-            self.heard = np.zeros(self.n_devices, np.int64)
+    def __init__(self, n_devices: int) -> None:
+        self.n_devices = int(n_devices)
+        self.frames = 0
+        self.frames_lost = 0
+        self._heard = np.zeros(self.n_devices, np.int64)
+        self._rows: list[NDArray[np.bool_]] = []
 
     def add(self, frame: Frame, present: NDArray[np.bool_] | None = None) -> None:
         self.frames += 1
-        self.frames_lost += not frame.received
-        self.heard += frame.present if present is None else present
+        if not frame.received:
+            self.frames_lost += 1
+        rows = self._rows
+        rows.append(frame.present if present is None else present)
+        if len(rows) >= self._FOLD:
+            self._fold()
+
+    def _fold(self) -> None:
+        if self._rows:
+            rows, self._rows = self._rows, []
+            self._heard += np.count_nonzero(rows, axis=0)
+
+    @property
+    def heard(self) -> NDArray[np.int64]:
+        """(D,) samples received per device."""
+        self._fold()
+        return self._heard
 
     @property
     def loss_fraction(self) -> float:
@@ -166,10 +182,12 @@ def _close_at_exit() -> None:
 
 class Journal:
     """A :class:`~orient2_core.body.take.TakeWriter` on a thread of its own: every call queues and returns at once;
-    the thread opens the file, writes each item straight to the OS and fsyncs (the writer's interval), so the
-    caller never waits on the disk. A write that fails sets :attr:`error` (one line) and the rest is dropped; the
-    file keeps what was written. At most ``max_queued`` items wait (beyond that a caller waits: a disk slower
-    than the capture for that long)."""
+    the thread opens the file, takes what is queued (a run of frame blocks is encoded together, one record per
+    block), writes it straight to the OS and fsyncs (the writer's interval), so the caller never waits on the disk.
+    A write that fails sets :attr:`error` (one line) and the rest is dropped; the file keeps what was written. At
+    most ``max_queued`` items wait (beyond that a caller waits: a disk slower than the capture for that long)."""
+
+    _BATCH = 64  # items the thread takes at once: one hand-over per batch, not per item
 
     def __init__(self, path: str | os.PathLike[str], device_ids: Sequence[int], *, rate_hz: float,
                  skeleton: Skeleton | None = None, mapping: Mapping | None = None, meta: dict | None = None,
@@ -178,7 +196,11 @@ class Journal:
         self.error: str | None = None
         self.frames_written = 0
         self._writer: TakeWriter | None = None  # the thread's, once the file is open
-        self._queue: queue.Queue[Any] = queue.Queue(maxsize=max(1, int(max_queued)))
+        self._max_queued = max(1, int(max_queued))
+        self._items: list[tuple[str, Any] | None] = []  # queued for the thread
+        self._lock = threading.Lock()
+        self._ready = threading.Condition(self._lock)  # the thread waits here for items
+        self._room = threading.Condition(self._lock)  # a caller waits here while max_queued items wait
         self._closed = False
         self._done = threading.Event()
         args = dict(rate_hz=rate_hz, skeleton=skeleton, mapping=mapping, meta=meta, overwrite=overwrite)
@@ -187,17 +209,33 @@ class Journal:
         _OPEN_JOURNALS.add(self)
         self._thread.start()
 
+    def _take_items(self) -> list[tuple[str, Any] | None]:
+        """Wait for items and take up to ``_BATCH`` of them."""
+        with self._lock:
+            while not self._items:
+                self._ready.wait()
+            items, self._items = self._items[:self._BATCH], self._items[self._BATCH:]
+            self._room.notify_all()
+        return items
+
     def _run(self, device_ids: tuple[int, ...], args: dict) -> None:
         writer = None
         try:
             writer = self._writer = TakeWriter(self.path, device_ids, **args)
-            while (item := self._queue.get()) is not None:
-                method, value = item
-                if method == "frames":
-                    writer.append_network_frames(value)
-                    self.frames_written += len(value)
-                else:
-                    getattr(writer, method)(*value)
+            while True:
+                items = self._take_items()
+                end = None in items
+                for frames, run in itertools.groupby(items[:items.index(None)] if end else items,
+                                                     key=lambda item: item[0] == "frames"):
+                    if frames:  # a run of frame blocks: encoded together, one FRMS record each
+                        blocks = [value for _, value in run]
+                        writer.append_network_blocks(blocks)
+                        self.frames_written += sum(map(len, blocks))
+                    else:
+                        for method, value in run:
+                            getattr(writer, method)(*value)
+                if end:
+                    break
         except (Orient2Error, OSError) as exc:
             self.error = f"{exc.strerror if isinstance(exc, OSError) and exc.strerror else exc}"
         except Exception as exc:  # a bug: say so, keep what is on disk
@@ -207,15 +245,22 @@ class Journal:
                 with contextlib.suppress(OSError):
                     writer.close()
             self._done.set()
+            with self._lock:
+                self._items = []
+                self._room.notify_all()
 
     def _put(self, item: tuple[str, Any] | None) -> None:
         """Queue ``item``; dropped once the thread has stopped (a full queue waits for it, never for a dead one)."""
-        while not self._done.is_set():
-            try:
-                self._queue.put(item, timeout=0.1)
+        with self._lock:
+            while len(self._items) >= self._max_queued:
+                if self._done.is_set():
+                    return
+                self._room.wait(0.1)
+            if self._done.is_set():
                 return
-            except queue.Full:
-                pass
+            self._items.append(item)
+            if len(self._items) == 1:  # the thread waits only on an empty queue
+                self._ready.notify()
 
     def append(self, frames: list[Frame]) -> None:
         if frames and not self._closed:
