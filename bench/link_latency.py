@@ -17,11 +17,9 @@ for the slots and the OS's own transport noise. Goal: p99 ≤ one TDMA frame + 2
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import struct
-import subprocess
 import sys
 import threading
 import time
@@ -32,12 +30,13 @@ import serial
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from _common import emulator, live_options, paced, print_headline, print_latencies, print_verdict
+
 from orient2_core.host.network import Network, percentiles_ms
 from orient2_core.link import mac
 from orient2_core.link.basestation import open_pty
 from orient2_core.link.radio import PhyConfig
 
-REPO = Path(__file__).resolve().parents[1]
 RATE_HZ = 64.0
 
 
@@ -49,10 +48,7 @@ def raw_pty_baseline(seconds: float, size_bytes: int) -> dict[str, float]:
     pad = b"\x55" * (size_bytes - 8)
 
     def writer() -> None:
-        t_next = time.monotonic()
-        while not stop.is_set():
-            t_next += 1.0 / RATE_HZ
-            time.sleep(max(0.0, t_next - time.monotonic()))
+        for _ in paced(RATE_HZ, stop):
             try:
                 os.write(master, struct.pack("<d", time.monotonic()) + pad)
             except BlockingIOError:
@@ -74,30 +70,18 @@ def raw_pty_baseline(seconds: float, size_bytes: int) -> dict[str, float]:
 
 
 def live(n_devices: int, seconds: float) -> dict:
-    proc = subprocess.Popen([sys.executable, "-m", "orient2_core.cli", "basestation", "--simulate", str(n_devices)],
-                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            stdin=subprocess.DEVNULL)
-    try:
-        path = proc.stdout.readline().strip()
-        with Network.open(path) as net:
-            ids = [d.address for d in net.discover()]
-            net.start(ids, rate_hz=RATE_HZ)
-            frames = sum(1 for _ in net.frames(seconds=seconds))
-            stats = net.stop().as_dict()
-    finally:
-        proc.terminate()
-        err = proc.communicate(timeout=10)[1]
+    with emulator(n_devices) as emu, Network.open(emu.path) as net:
+        ids = [d.address for d in net.discover()]
+        net.start(ids, rate_hz=RATE_HZ)
+        frames = sum(1 for _ in net.frames(seconds=seconds))
+        stats = net.stop().as_dict()
     stats["frames_seen"] = frames
-    stats["emulator"] = err.strip().splitlines()[-1] if err.strip() else ""
+    stats["emulator"] = emu.last_line
     return stats
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--devices", type=int, default=15)
-    parser.add_argument("--seconds", type=float, default=20.0)
-    parser.add_argument("--json", action="store_true")
-    args = parser.parse_args()
+    args = live_options(__doc__.splitlines()[0])
 
     layout = mac.FrameLayout.build(RATE_HZ, args.devices, PhyConfig(), mac.TdmaConfig())
     floor_ms = round(layout.end_s * 1e3, 3)
@@ -120,19 +104,14 @@ def main() -> int:
     if args.json:
         print(json.dumps(result))
         return 0
-    print(f"{args.devices} devices at {RATE_HZ:g} Hz for {args.seconds:g} s, load {result['load_avg_1min']:.1f}: "
-          f"{ours['frames_received']}/{ours['frames_expected']} frames, loss {ours['loss_fraction']:.3%}, "
-          f"clock-sync round trip {ours['clock_sync_rtt_ms']} ms")
-    print(f"{'latency (ms)':<40}{'p50':>9}{'p99':>9}{'max':>9}")
-    rows = [("TDMA floor (last slot closes)", {"p50": floor_ms, "p99": floor_ms, "max": floor_ms}),
-            ("baseline: raw pty + pyserial, one way", baseline),
-            ("ours: sample -> frame out of the API", lat),
-            ("ours - floor", over)]
-    for name, v in rows:
-        print(f"{name:<40}{v['p50']:>9.3f}{v['p99']:>9.3f}{v['max']:>9.3f}")
-    ratio = result["ratio_over_floor_to_raw_pty"]
-    print(f"(ours - floor) / raw pty: p50 {ratio['p50']}x, p99 {ratio['p99']}x; goal p99 <= {goal_ms:.3f} ms: "
-          f"{'met' if result['goal_met'] else 'NOT met'}")
+    print_headline(args, RATE_HZ, result["load_avg_1min"], f"{ours['frames_received']}/{ours['frames_expected']} "
+                   f"frames, loss {ours['loss_fraction']:.3%}, clock-sync round trip {ours['clock_sync_rtt_ms']} ms")
+    print_latencies([("TDMA floor (last slot closes)", {"p50": floor_ms, "p99": floor_ms, "max": floor_ms}),
+                     ("baseline: raw pty + pyserial, one way", baseline),
+                     ("ours: sample -> frame out of the API", lat),
+                     ("ours - floor", over)], 40)
+    print_verdict("(ours - floor) / raw pty", result["ratio_over_floor_to_raw_pty"], f"p99 <= {goal_ms:.3f} ms",
+                  result["goal_met"])
     return 0
 
 

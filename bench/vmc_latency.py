@@ -18,7 +18,6 @@ Goal (issue 13): VMC adds ≤ 1 ms at p99.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import socket
@@ -32,6 +31,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from _common import emulator, live_options, paced, print_headline, print_latencies, print_verdict
 
 from orient2_core.body.mapping import suggest_mapping
 from orient2_core.body.stance import calibrate
@@ -95,18 +96,11 @@ out.flush()
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--devices", type=int, default=15)
-    parser.add_argument("--seconds", type=float, default=20.0)
-    parser.add_argument("--json", action="store_true")
-    args = parser.parse_args()
+    args = live_options(__doc__.splitlines()[0])
 
     skeleton = read_bvh(CLIP).skeleton
     receiver = subprocess.Popen([sys.executable, "-c", RECEIVER], stdout=subprocess.PIPE, stdin=subprocess.DEVNULL)
     port = int(receiver.stdout.readline())
-    station = subprocess.Popen([sys.executable, "-m", "orient2_core.cli", "basestation", "--simulate",
-                                str(args.devices)], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                               text=True, stdin=subprocess.DEVNULL)
     out_s: dict[float, float] = {}
     stop = threading.Event()
     n = len(skeleton)
@@ -115,15 +109,11 @@ def main() -> int:
 
     def raw_baseline(sock: socket.socket) -> None:
         pad = b"\x55" * (bundle_bytes - 11)
-        t_next = time.monotonic()
-        while not stop.is_set():
-            t_next += 1.0 / RATE_HZ
-            time.sleep(max(0.0, t_next - time.monotonic()))
+        for _ in paced(RATE_HZ, stop):
             sock.sendto(b"RAW" + struct.pack("<d", time.monotonic()) + pad, ("127.0.0.1", port))
 
-    try:
-        path = station.stdout.readline().strip()
-        with Network.open(path) as net, socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as raw:
+    with emulator(args.devices) as station:
+        with Network.open(station.path) as net, socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as raw:
             ids = [d.address for d in net.discover()]
             mapping = suggest_mapping(skeleton, ids)
             net.start(ids, rate_hz=RATE_HZ)
@@ -155,9 +145,6 @@ def main() -> int:
             link = net.stop().as_dict()
             time.sleep(0.2)
             raw.sendto(b"STOP", ("127.0.0.1", port))
-    finally:
-        station.terminate()
-        station.communicate(timeout=10)
     lines = receiver.communicate(timeout=30)[0].splitlines()
     vmc_s, raw_s, recv_s = [], [], {}
     for line in lines:
@@ -193,22 +180,15 @@ def main() -> int:
     if args.json:
         print(json.dumps(result))
         return 0
-    print(f"{args.devices} devices at {RATE_HZ:g} Hz for {args.seconds:g} s, load {result['load_avg_1min']}: "
-          f"{len(out_s)} frames out of the API, {len(vmc_s)} bundles received ({sender.sent} sent, "
-          f"{result['plugin_dropped']} dropped by the plugin queue)")
-    print(f"{'latency (ms)':<46}{'p50':>9}{'p99':>9}{'max':>9}")
-    for name, v in (("link: sample -> frame out of the API", link["latency_ms"]),
-                    ("VMC: frame out of the API -> bundle received", vmc_ms),
-                    ("baseline: raw UDP datagram, one way", raw_ms),
-                    ("VMC - baseline (percentile by percentile)", {**result["vmc_minus_raw_udp_ms"], "max": None})):
-        print(f"{name:<46}{v['p50']:>9.3f}{v['p99']:>9.3f}" + (f"{v['max']:>9.3f}" if v["max"] is not None else
-                                                                 f"{'-':>9}"))
+    print_headline(args, RATE_HZ, result["load_avg_1min"], f"{len(out_s)} frames out of the API, {len(vmc_s)} bundles "
+                   f"received ({sender.sent} sent, {result['plugin_dropped']} dropped by the plugin queue)")
+    print_latencies([("link: sample -> frame out of the API", link["latency_ms"]),
+                     ("VMC: frame out of the API -> bundle received", vmc_ms),
+                     ("baseline: raw UDP datagram, one way", raw_ms),
+                     ("VMC - baseline (percentile by percentile)", result["vmc_minus_raw_udp_ms"])], 46)
     print("  of which")
-    for name, v in stages_ms.items():
-        print(f"    {name:<42}{v['p50']:>9.3f}{v['p99']:>9.3f}{v['max']:>9.3f}")
-    ratio = result["ratio_vmc_to_raw_udp"]
-    print(f"VMC / raw UDP: p50 {ratio['p50']}x, p99 {ratio['p99']}x; goal VMC p99 <= 1 ms: "
-          f"{'met' if result['goal_met'] else 'NOT met'}")
+    print_latencies(list(stages_ms.items()), 42, header=False, indent="    ")
+    print_verdict("VMC / raw UDP", result["ratio_vmc_to_raw_udp"], "VMC p99 <= 1 ms", result["goal_met"])
     return 0
 
 
