@@ -3,10 +3,11 @@
 The frames are ``network.Frame`` objects as the host API hands them out (slowly turning orientations, 1 % of the
 samples missing), generated as fast as the recorder takes them and fed to the capture engine (``capture.Capture``:
 a 1 s stance window, then the journal's writer thread and ``take.TakeWriter``) — the same path as
-``orient2 record``, minus the serial link. Reported: peak RSS of the process
-while recording (VmHWM), its growth over the last 90 % of the take (flat memory ⇒ ~0), the baseline of a
-recorder that kept the frames in memory (the take's data size, float64 as the host API delivers it), the journal
-size, and the time ``bake.bake_file`` needs for the take → BVH at the take's rate.
+``orient2 record``, minus the serial link. Reported: peak RSS of the process while recording (VmHWM), its growth
+over the last 90 % of the take (flat memory ⇒ ~0), the baseline of a recorder that kept the frames in memory (the
+take's data size, float64 as the host API delivers it), the journal size, the recording's wall and CPU time (every
+thread: the caller's and the journal's), and the time ``bake.bake_file`` needs for the take → BVH at the take's
+rate.
 
     .venv/bin/python bench/long_take.py [--minutes 60] [--out PATH] [--json]
 """
@@ -59,7 +60,7 @@ def record(path: Path, minutes: float) -> dict:
     axes /= np.linalg.norm(axes, axis=1, keepdims=True)
     q0 = quat.from_rotvec(rng.normal(size=(d, 3)))
     block = 640  # frames generated per numpy batch (10 s)
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), time.process_time()
     rss_early = None
     capture = Capture(devices, RATE_HZ, skeleton=skeleton, mapping=mapping)
     capture.begin_stance(1.0 - 0.5 / RATE_HZ)  # the first 64 frames; the capture starts at 1 s
@@ -79,10 +80,10 @@ def record(path: Path, minutes: float) -> dict:
             rss_early = _rss_mb()
     capture.close()
     journal.wait()
-    record_s = time.perf_counter() - t0
+    record_s, record_cpu_s = time.perf_counter() - t0, time.process_time() - cpu0
     rss = _rss_mb()
     return {"minutes": minutes, "frames": n, "capture_frames": n - round(RATE_HZ), "devices": d,
-            "record_s": round(record_s, 2),
+            "record_s": round(record_s, 2), "record_cpu_s": round(record_cpu_s, 2),
             "peak_rss_recording_mb": round(rss, 1), "rss_growth_mb": round(rss - (rss_early or rss), 1),
             "in_memory_baseline_mb": round(n * d * (4 + 1 + 1) * 8 / 2**20, 1),
             "journal_mb": round(path.stat().st_size / 2**20, 1)}
@@ -107,9 +108,10 @@ def main(argv: list[str] | None = None) -> int:
     else:
         print(f"{r['minutes']:g}-minute take, {r['devices']} devices at {RATE_HZ:g} Hz: {r['frames']} frames")
         ratio = r["in_memory_baseline_mb"] / r["peak_rss_recording_mb"]
-        print(f"  recording  {r['record_s']:.1f} s; peak RSS {r['peak_rss_recording_mb']:.0f} MB (goal < 200), growth "
-              f"over the last 90 % {r['rss_growth_mb']:.1f} MB; a recorder keeping the frames would hold "
-              f"{r['in_memory_baseline_mb']:.0f} MB more ({ratio:.1f}x our peak); journal {r['journal_mb']:.0f} MB")
+        print(f"  recording  {r['record_s']:.1f} s ({r['record_cpu_s']:.1f} s CPU, every thread); peak RSS "
+              f"{r['peak_rss_recording_mb']:.0f} MB (goal < 200), growth over the last 90 % {r['rss_growth_mb']:.1f} "
+              f"MB; a recorder keeping the frames would hold {r['in_memory_baseline_mb']:.0f} MB more ({ratio:.1f}x "
+              f"our peak); journal {r['journal_mb']:.0f} MB")
         print(f"  bake → BVH {r['bake_s']:.1f} s (goal < 60) for {r['baked_frames']} frames, {r['bvh_mb']:.0f} MB")
     return 0
 
