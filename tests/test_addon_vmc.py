@@ -14,11 +14,10 @@ import pytest
 
 bpy = pytest.importorskip("bpy")
 
-from test_addon_live import _fk_heads, _heads, _run_timer  # noqa: E402 (the same checks as a basestation take)
+from test_addon_live import _fk_heads, _heads, _pose_checker, _run_timer  # noqa: E402 (the same checks as a basestation take)
 
 import blender_addon  # noqa: E402
 from blender_addon import live  # noqa: E402
-from orient2_core.body import stance  # noqa: E402
 from orient2_core.body.bake import bake  # noqa: E402
 from orient2_core.body.take import read_take  # noqa: E402
 from orient2_core.formats.bvh import read_bvh  # noqa: E402
@@ -88,19 +87,7 @@ def test_vmc_source_drives_the_rig_records_bakes_and_streams_vmc(tmp_path):
 
         skeleton, names = session.skeleton, session.skeleton.names
         checked: list[int] = []
-
-        def pose_matches_core() -> None:  # the rig's pose is the core's pose of the same frame
-            frame = session.last_frame
-            if frame is None or frame.number in checked or not frame.received:
-                return
-            q = frame.quat[session.columns]
-            if np.isnan(q).any():
-                return
-            local, _ = stance.pose(skeleton, session.calibration, q[None])
-            anim = Animation(skeleton, local, session.calibration.stance_translations[None], RATE_HZ)
-            np.testing.assert_allclose(_heads(rig, names), _fk_heads(anim)[0],
-                                       atol=POS_TOL * skeleton.height() * SCALE)
-            checked.append(frame.number)
+        pose_matches_core = _pose_checker(session, rig, checked)  # the rig's pose is the core's pose of the frame
 
         assert bpy.ops.orient2.record() == {"FINISHED"}
         take_path = session.take_path
