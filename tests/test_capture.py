@@ -16,10 +16,10 @@ import pytest
 
 from orient2_core.body import stance
 from orient2_core.body.mapping import suggest_mapping
-from orient2_core.body.take import read_take
+from orient2_core.body.take import TakeWriter, _read_records, read_take
 from orient2_core.errors import OutputError
 from orient2_core.formats.bvh import read_bvh
-from orient2_core.host.capture import Capture, EndReason
+from orient2_core.host.capture import Capture, EndReason, Journal
 from orient2_core.host.network import Frame
 from orient2_core.model import quat
 
@@ -179,6 +179,48 @@ def test_the_journal_writes_and_fsyncs_off_the_callers_thread(tmp_path, body, mo
     assert capture.wait(5.0)
     assert len(threads) >= 3 and all(name.startswith("orient2-journal") for name in threads), threads
     assert read_take(tmp_path / "c.o2take").n_frames == 64
+
+
+def test_a_journal_that_falls_behind_writes_one_record_per_block_byte_for_byte(tmp_path, monkeypatch):
+    """The journal's thread takes a backlog of frame blocks at once: the file's frame records are still exactly
+    those of one ``append_network_frames`` per block handed over (the path before the batched writer)."""
+    ids = (2, 5, 9)
+    frames = _frames(ids, 300, still=False)
+    handed: list[list[Frame]] = []
+    batches: list[int] = []
+    gate = threading.Event()
+    real_append, real_blocks = Journal.append, TakeWriter.append_network_blocks
+
+    def append(self, block):  # the real hand-over, noting each block
+        handed.append(list(block))
+        real_append(self, block)
+
+    def blocks(self, run):  # the real writer, held until the capture has queued a backlog
+        gate.wait(10.0)
+        batches.append(len(run))
+        real_blocks(self, run)
+
+    monkeypatch.setattr(Journal, "append", append)
+    monkeypatch.setattr(TakeWriter, "append_network_blocks", blocks)
+    capture = Capture(ids, RATE_HZ)
+    capture.start_recording(tmp_path / "behind.o2take")
+    for frame in frames:
+        capture.feed([frame])
+    gate.set()
+    capture.stop()
+    assert capture.wait(5.0) and capture.journal is None
+    assert max(batches) > 1 and sum(len(b) for b in handed) == 300 and len(handed) == 100  # blocks of 3 frames
+    with TakeWriter(tmp_path / "one.o2take", ids, rate_hz=RATE_HZ) as w:
+        for block in handed:
+            w.append_network_frames(block)
+
+    def frame_records(path):
+        records, notes = _read_records((tmp_path / path).read_bytes())
+        assert not notes
+        return [bytes(payload) for tag, payload in records if tag == b"FRMS"]
+
+    assert frame_records("behind.o2take") == frame_records("one.o2take")
+    assert len(frame_records("one.o2take")) == len(handed)
 
 
 def test_a_take_that_cannot_be_written_ends_with_an_error_and_an_existing_one_is_refused(tmp_path, body):
