@@ -40,6 +40,11 @@ the instant it is handed out (queued and called back) minus the host time of its
 clocks drift apart (±40 ppm ≈ 2.4 ms per minute at worst on real hardware; zero for the emulator, which runs on the
 host's clock).
 
+Clocks wrap: every time on the wire is a u32 µs count (71.6 minutes) and frame numbers are u32; the host unwraps
+each to an ever-increasing value (a large backwards step is a wrap: :class:`protocol.Unwrapper`), so
+``Frame.number``, ``Frame.frame_time_s`` and ``Frame.sample_time_s`` keep increasing through a capture of any
+length, and so do the takes and latency figures made of them.
+
 Robustness (docs/protocol.md, "Host loss, repeats and retries"): the port is opened exclusively, so a second
 program on it is refused at once; while capturing, the reader thread sends a :class:`protocol.KeepAlive` every
 ``protocol.KEEPALIVE_S`` (the basestation stops a capture whose host has fallen silent); every command is re-sent
@@ -65,12 +70,13 @@ from __future__ import annotations
 import abc
 import contextlib
 import errno
+import itertools
 import math
 import queue
 import threading
 import time
 from array import array
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Self
 
@@ -95,6 +101,9 @@ RETRY_S = 0.3
 _NOISE_RETRY_GAP_S = 0.02  # a request is re-sent at most this often when line noise hits while it waits
 #: Clock-sync round trips longer than this are not used (a delayed answer maps the capture clock wrongly).
 MAX_SYNC_RTT_S = 0.02
+#: Requests in flight at once when several are pipelined (:meth:`Network.configs`): each has its own ``seq``,
+#: so well inside the 255 sequence numbers that an answer to an earlier try could still carry.
+MAX_OUTSTANDING = 16
 
 
 @dataclass(frozen=True)
@@ -153,7 +162,9 @@ class Frame:
     its sample (its clock, seconds; NaN where missing); ``quat`` (D, 4) float64 (w, x, y, z) device-to-global
     quaternions (NaN rows where missing); ``missing`` the addresses not heard;
     ``host_time_s`` ``time.monotonic()`` when the frame's bytes arrived; ``frame_time_s`` the frame's start on the
-    capture clock; ``received`` is False for a frame whose serial packet never arrived (all devices missing)."""
+    capture clock (``frame_time_s`` and ``sample_time_s`` are unwrapped through the u32 µs wrap: they keep
+    increasing however long the capture); ``received`` is False for a frame whose serial packet never arrived (all
+    devices missing; its start is counted back from the next frame received)."""
 
     number: int
     host_time_s: float
@@ -310,7 +321,11 @@ class _Capture:
         self.clock_sync_rtt_s = math.inf  # round trip of the best clock-sync exchange: the offset is good to half
         self.clock_sync_rejected = 0  # exchanges whose round trip was implausible (negative or > MAX_SYNC_RTT_S)
         self.index = {a: i for i, a in enumerate(devices)}
-        self.last_sample_us: dict[int, int] = {}
+        self.last_sample_us: dict[int, int] = {}  # each device's last sample time, unwrapped
+        # the u32 capture clock and frame count, unwrapped to ever-increasing values (a large backwards step is a
+        # wrap): the clock is anchored on the start's Ack (:meth:`anchor`) so frames and clock sync agree on it
+        self.frame_clock = protocol.Unwrapper(32)
+        self.frame_count = protocol.Unwrapper(32)
         self.next_number = 0
         self.received = 0
         self.heard = np.zeros(len(devices), dtype=np.int64)
@@ -319,15 +334,24 @@ class _Capture:
         self.started_host_s = time.monotonic()
         self.last_host_s = self.started_host_s
 
+    def anchor(self, start_clock_us: int) -> None:
+        """The capture clock at the start (its Ack's ``time_us``): the first frame time is unwrapped nearest it."""
+        with self.lock:
+            if self.frame_clock.last is None:
+                self.frame_clock.last = start_clock_us
+
     def frames_from(self, packet: protocol.FrameSamples, host_time_s: float) -> list[Frame]:
         """The host frames this packet completes: gap fillers for lost frame numbers, then the frame itself."""
-        if packet.frame < self.next_number:
+        with self.lock:
+            number = self.frame_count(packet.frame)
+            frame_time_s = self.frame_clock(packet.frame_time_us) * 1e-6
+        if number < self.next_number:
             return []  # a duplicate or a frame from before the capture started
         d = len(self.devices)
-        out = [self._lost(n, host_time_s) for n in range(self.next_number, packet.frame)]
+        out = [self._lost(n, host_time_s, frame_time_s - (number - n) / self.rate_hz)
+               for n in range(self.next_number, number)]
         sample_s = np.full(d, np.nan)
         raw = np.zeros((d, 4), dtype=np.int16)
-        frame_time_s = packet.frame_time_us * 1e-6
         for e in packet.entries:
             i = self.index.get(e.address)
             if i is None:
@@ -343,14 +367,15 @@ class _Capture:
         with self.lock:
             self.heard += present
             self.received += 1
-            self.next_number = packet.frame + 1
+            self.next_number = number + 1
         missing = tuple(a for a, p in zip(self.devices, present, strict=True) if not p)
-        out.append(Frame(packet.frame, host_time_s, frame_time_s, self.devices, sample_s, q, missing))
+        out.append(Frame(number, host_time_s, frame_time_s, self.devices, sample_s, q, missing))
         return out
 
-    def _lost(self, number: int, host_time_s: float) -> Frame:
+    def _lost(self, number: int, host_time_s: float, frame_time_s: float) -> Frame:
+        """A frame whose packet never arrived: every device missing, its start counted back from the next one's."""
         d = len(self.devices)
-        return Frame(number, host_time_s, number / self.rate_hz, self.devices, np.full(d, np.nan),
+        return Frame(number, host_time_s, frame_time_s, self.devices, np.full(d, np.nan),
                      np.full((d, 4), np.nan), self.devices, received=False)
 
     def record_out(self, frame: Frame, out_host_s: float) -> None:
@@ -402,6 +427,23 @@ class _Capture:
             clock_sync_rtt_ms=round(self.clock_sync_rtt_s * 1e3, 3) if synced else None,
             serial=serial_stats,
         )
+
+
+@dataclass
+class _InFlight:
+    """A request sent and not yet answered (:meth:`Network._requests`)."""
+
+    index: int
+    payload: protocol.Payload
+    dst: int | None
+    want: type[protocol.Payload]
+    sent_s: float
+    deadline_s: float
+    tries: int = 1
+
+    @property
+    def target(self) -> str:
+        return "basestation" if self.dst is None else f"device {self.dst}"
 
 
 class Network(QueuedSource):
@@ -562,28 +604,63 @@ class Network(QueuedSource):
 
     def _request(self, payload: protocol.Payload, dst: int | None, want: type[protocol.Payload],
                  timeout_s: float | None = None) -> tuple[protocol.Packet, float, float, int]:
-        """Send and wait for the answer of type ``want``; returns (packet, sent_s, arrival_s, tries).
+        """Send and wait for the answer of type ``want``; returns (packet, sent_s, arrival_s, tries) (one
+        :meth:`_requests` exchange)."""
+        return self._requests([(payload, dst, want)], timeout_s)[0]
 
-        Lost or corrupted answers: the request is sent again with the same ``seq`` (every request is idempotent,
-        docs/protocol.md) :data:`RETRY_S` after the last try, or at once when line noise destroyed a packet while
-        it waited, until the answer comes or ``timeout_s`` (default the network's) has passed since the first."""
+    def _requests(self, requests: Sequence[tuple[protocol.Payload, int | None, type[protocol.Payload]]],
+                  timeout_s: float | None = None) -> list[tuple[protocol.Packet, float, float, int]]:
+        """Send ``requests`` (payload, destination, answer type wanted) pipelined, up to :data:`MAX_OUTSTANDING`
+        in flight at once, each with its own ``seq``; returns, in request order, (answer packet, host time its last
+        try was sent, host time the answer was read, tries).
+
+        Lost or corrupted answers: a request is sent again with the same ``seq`` (every request is idempotent,
+        docs/protocol.md) :data:`RETRY_S` after its last try, or as soon as line noise destroys a packet while it
+        waits (at most every ``_NOISE_RETRY_GAP_S``), until its answer comes or ``timeout_s`` (default the
+        network's) has passed since its first try. A Nack or a request out of time raises :class:`LinkError`."""
         wait_s = self.timeout_s if timeout_s is None else timeout_s
-        target = "basestation" if dst is None else f"device {dst}"
+        results: list[tuple[protocol.Packet, float, float, int] | None] = [None] * len(requests)
+        todo = iter(range(len(requests)))
+        active: dict[int, _InFlight] = {}  # seq -> request in flight
         with self._command_lock:
-            deadline = time.monotonic() + wait_s
-            seq, tries = None, 0
-            while (now := time.monotonic()) < deadline:
-                seq, sent_s = self._send(payload, dst, seq)
-                tries += 1
-                until_s = min(deadline, sent_s + RETRY_S)
-                for packet, arrival_s in self._answers_to(seq, until_s, noise_after_s=sent_s):
-                    if isinstance(packet.payload, protocol.Nack):
-                        raise LinkError(f"{target} refused {type(payload).__name__}: {packet.payload.reason}")
-                    if isinstance(packet.payload, want):
-                        return packet, sent_s, arrival_s, tries
+            errors = self._line_errors()
+            for i in itertools.islice(todo, MAX_OUTSTANDING):
+                self._launch(i, requests[i], wait_s, active)
+            while active:
+                now = time.monotonic()
+                noise = self._line_errors() != errors
+                errors = self._line_errors()
+                for seq, fl in active.items():
+                    if now >= fl.deadline_s:
+                        raise LinkError(f"no answer from {fl.target} to {type(fl.payload).__name__} within "
+                                        f"{wait_s:g} s")
+                    if now >= fl.sent_s + RETRY_S or (noise and now >= fl.sent_s + _NOISE_RETRY_GAP_S):
+                        _, fl.sent_s = self._send(fl.payload, fl.dst, seq)
+                        fl.tries += 1
+                next_s = min(min(fl.sent_s + RETRY_S, fl.deadline_s) for fl in active.values())
+                try:
+                    packet, arrival_s = self._answers.get(timeout=min(max(next_s - now, 1e-3), 0.01))
+                except queue.Empty:
+                    self._check_link()
+                    continue
                 self._check_link()
-                time.sleep(max(0.0, now + _NOISE_RETRY_GAP_S - time.monotonic()))
-        raise LinkError(f"no answer from {target} to {type(payload).__name__} within {wait_s:g} s")
+                fl = active.get(packet.seq)  # type: ignore[arg-type]
+                if fl is None:
+                    continue  # an answer to an earlier try of a request already answered, or to nothing of ours
+                if isinstance(packet.payload, protocol.Nack):
+                    raise LinkError(f"{fl.target} refused {type(fl.payload).__name__}: {packet.payload.reason}")
+                if isinstance(packet.payload, fl.want):
+                    del active[packet.seq]  # type: ignore[arg-type]
+                    results[fl.index] = (packet, fl.sent_s, arrival_s, fl.tries)
+                    for i in itertools.islice(todo, 1):
+                        self._launch(i, requests[i], wait_s, active)
+        return results  # type: ignore[return-value]
+
+    def _launch(self, index: int, request: tuple[protocol.Payload, int | None, type[protocol.Payload]],
+                wait_s: float, active: dict[int, _InFlight]) -> None:
+        payload, dst, want = request
+        seq, sent_s = self._send(payload, dst)
+        active[seq] = _InFlight(index, payload, dst, want, sent_s, sent_s + wait_s)
 
     def discover(self, window_ms: int = 200, rounds: int = 2) -> list[DeviceInfo]:
         """Devices that answer a discovery broadcast within ``window_ms`` (sorted by address).
@@ -638,8 +715,22 @@ class Network(QueuedSource):
 
     def config(self, device: int) -> dict[str, int | float | str | bytes]:
         """Every configuration value of ``device`` (the keys listed under :data:`CONFIG_KEYS`)."""
-        keys = str(self.get_config(device, CONFIG_KEYS))
-        return {k: self.get_config(device, k) for k in keys.split(",") if k}
+        return self.configs([device])[device]
+
+    def configs(self, devices: Iterable[int]) -> dict[int, dict[str, int | float | str | bytes]]:
+        """Every configuration value of each of ``devices``: their key lists, then every value, each batch of
+        requests pipelined (up to :data:`MAX_OUTSTANDING` in flight; the radio carries them one after another, so
+        the listing costs about one radio exchange per value instead of one serial and radio round trip)."""
+        devices = [int(d) for d in devices]
+        answers = self._requests([(protocol.ConfigGet(CONFIG_KEYS), d, protocol.ConfigValue) for d in devices])
+        keys = {d: [k for k in str(a[0].payload.value).split(",") if k]
+                for d, a in zip(devices, answers, strict=True)}
+        wanted = [(d, k) for d in devices for k in keys[d]]
+        values = self._requests([(protocol.ConfigGet(k), d, protocol.ConfigValue) for d, k in wanted])
+        out: dict[int, dict[str, int | float | str | bytes]] = {d: {} for d in devices}
+        for (d, k), (packet, *_) in zip(wanted, values, strict=True):
+            out[d][k] = packet.payload.value
+        return out
 
     def set_config(self, device: int, key: str, value: int | float | str | bytes) -> None:
         """Set one configuration value (the device acknowledges it; refusals raise :class:`LinkError`)."""
@@ -647,11 +738,19 @@ class Network(QueuedSource):
 
     def status(self, device: int) -> DeviceStatus:
         """The device's battery, link quality and sync-miss count."""
-        packet, *_ = self._request(protocol.GetStatus(), device, protocol.Status)
-        s = packet.payload
-        gauge = (None, None, None) if s.charge_permille is None else (
-            s.charge_permille / 1e3, float(s.time_left_s), float(s.capture_left_s))
-        return DeviceStatus(device, s.battery_mv, s.rssi_dbm, s.link_quality, s.sync_misses, *gauge)
+        return self.statuses([device])[device]
+
+    def statuses(self, devices: Iterable[int]) -> dict[int, DeviceStatus]:
+        """:meth:`status` of each of ``devices``, the requests pipelined as in :meth:`configs`."""
+        devices = [int(d) for d in devices]
+        out = {}
+        for device, (packet, *_) in zip(devices, self._requests(
+                [(protocol.GetStatus(), d, protocol.Status) for d in devices]), strict=True):
+            s = packet.payload
+            gauge = (None, None, None) if s.charge_permille is None else (
+                s.charge_permille / 1e3, float(s.time_left_s), float(s.capture_left_s))
+            out[device] = DeviceStatus(device, s.battery_mv, s.rssi_dbm, s.link_quality, s.sync_misses, *gauge)
+        return out
 
     def sleep(self, devices: Iterable[int], wor_interval_ms: int = 500) -> None:
         """Put ``devices`` to sleep (each Acks first); they then poll for a wake every ``wor_interval_ms``."""
@@ -733,8 +832,8 @@ class Network(QueuedSource):
         finally:
             with contextlib.suppress(LinkError):
                 self._request(protocol.RawCapture(0), device, protocol.Ack)
-        t_us = np.array(times, dtype=np.int64)
-        t_us[1:] += np.cumsum(np.diff(t_us) < 0) << 32  # the 32-bit device clock wraps every 71.6 minutes
+        unwrap = protocol.Unwrapper(32)  # the u32 device clock wraps every 71.6 minutes
+        t_us = np.array([unwrap(t) for t in times], dtype=np.int64)
         return t_us * 1e-6, np.array(counts, dtype=np.uint16).reshape(-1, 9)
 
     def simulate_operator(self, device: int, kind: str, down_axis: int, down_sign: int, duration_s: float,
@@ -766,6 +865,7 @@ class Network(QueuedSource):
         except (LinkError, ProtocolError):
             self._capture = None
             raise
+        capture.anchor(packet.time_us or 0)
         capture.host_offset_s = 0.5 * (sent_s + arrival_s) - (packet.time_us or 0) * 1e-6  # first estimate
         if tries == 1:  # a repeated start's Ack may answer an earlier try: only the keep-alive exchanges sync then
             capture.clock_sample(sent_s, arrival_s, packet.time_us or 0)

@@ -15,7 +15,8 @@ any serial port. Serial traffic is COBS-framed packets (``protocol.encode_frame`
   during a capture (the air is TDMA);
   after StopCapture, requests and discovery are accepted and held until the stop syncs are out.
 - :class:`~protocol.StartCapture` (no ``dst``) → TDMA capture of the listed devices at the rate; Ack'd at once,
-  its ``time_us`` header field = 0 marks the capture clock's origin. Then one :class:`~protocol.FrameSamples` per TDMA
+  its ``time_us`` header field = 0 marks the capture clock's origin (``clock_start_us`` instead, a test aid that
+  starts the clock just before its u32 wrap). Then one :class:`~protocol.FrameSamples` per TDMA
   frame, sent as soon as the frame's last slot has closed: frame number, ``frame_time_us`` (frame start on the
   capture clock), each sample heard (device address, the device's own 32-bit sample timestamp, int16 quaternion)
   and the addresses not heard. A StartCapture repeated with the running capture's ``seq`` (its Ack was lost) is
@@ -134,6 +135,33 @@ class _Keyed:
 
     def config_get(self, key: str) -> Any:
         return self._keys if key == KEYS_KEY else self._source.config_get(key)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._source, name)
+
+
+class _ClockStart:
+    """Wraps a device source so its clock reads ``offset_s`` more (a test aid, ``clock_start_us``): every sample
+    time it returns is shifted; its simulation (and its cell) still runs on the network's time."""
+
+    def __init__(self, source: Any, offset_s: float) -> None:
+        self._source = source
+        self._offset_s = offset_s
+
+    def _shift(self, out: Any) -> Any:
+        return None if out is None else (out[0] + self._offset_s, out[1])
+
+    def sample_at(self, t_s: float, tolerance_s: float) -> Any:
+        return self._shift(self._source.sample_at(t_s, tolerance_s))
+
+    def latest_output(self) -> Any:
+        return self._shift(self._source.latest_output())
+
+    def raw_samples(self) -> Any:
+        import dataclasses
+
+        block = self._source.raw_samples()
+        return dataclasses.replace(block, t_s=block.t_s + self._offset_s)
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self._source, name)
@@ -290,12 +318,14 @@ def simulated_network(n_devices: int, *, motion: str | os.PathLike[str] | None =
                       seed: int = 0, drift_ppm: float = 40.0,
                       eeprom_dir: str | os.PathLike[str] | None = None,
                       config: TdmaConfig | None = None,
-                      charge: float | Mapping[int, float] | None = None) -> TdmaNetwork:
+                      charge: float | Mapping[int, float] | None = None, clock_start_us: int = 0) -> TdmaNetwork:
     """A :class:`mac.TdmaNetwork` of ``n_devices`` at addresses 1..N: replay devices, or firmware devices driven by
     the ``motion`` clip, device ``k`` on ``joints[(k - 1) % len(joints)]`` (module docstring); ``loss`` per packet,
     in bursts of ``burst_len`` packets when > 1. Every device drains a cell (``device.power``); ``charge`` (0..1, or
     ``{address: charge}`` with key 0 for every device not listed) starts them there, else they resume the state
-    kept in ``eeprom_dir`` (``deviceNNN[.eeprom].battery.json``), else full."""
+    kept in ``eeprom_dir`` (``deviceNNN[.eeprom].battery.json``), else full. ``clock_start_us`` (a test aid, e.g.
+    a few seconds before 2**32 to cross the u32 wrap of the device clocks at once) is what every device's clock
+    reads at time 0, so every sample time it sends is that much later."""
     if not 1 <= n_devices < P.BROADCAST:
         raise LinkError(f"--simulate needs 1..{P.BROADCAST - 1} devices, got {n_devices}")
     values = charge.values() if isinstance(charge, Mapping) else [] if charge is None else [charge]
@@ -309,6 +339,8 @@ def simulated_network(n_devices: int, *, motion: str | os.PathLike[str] | None =
         devices = _replay_devices(n_devices, charge, folder)
     else:
         devices = _motion_devices(n_devices, motion, joints, seed, folder, charge)
+    if clock_start_us:
+        devices = [_ClockStart(d, clock_start_us * 1e-6) for d in devices]
     return TdmaNetwork(devices, loss=_loss_model(loss, burst_len), drift_ppm=drift_ppm, seed=seed, config=config)
 
 
@@ -331,8 +363,10 @@ class Basestation:
     """Serves the protocol on a pty in front of a simulated network (module docstring)."""
 
     def __init__(self, net: TdmaNetwork, *, paced: bool = True, retry_s: float = 0.06, retries: int = 4,
-                 max_backlog_bytes: int = 65536, host_timeout_s: float = P.HOST_TIMEOUT_S) -> None:
+                 max_backlog_bytes: int = 65536, host_timeout_s: float = P.HOST_TIMEOUT_S,
+                 clock_start_us: int = 0) -> None:
         self.net = net
+        self.clock_start_us = int(clock_start_us)  # what the capture clock reads at a capture's start (test aid)
         self.host_timeout_s = host_timeout_s
         self.paced = paced
         self.retry_s = retry_s
@@ -499,10 +533,11 @@ class Basestation:
         self._start_seq = None
 
     def _capture_clock_us(self) -> int | None:
-        """The capture clock now (µs since the capture start, u32), None when no capture runs."""
+        """The capture clock now (µs since the capture start, plus ``clock_start_us``; sent modulo 2**32), None
+        when no capture runs."""
         if self._capture_t0 is None:
             return None
-        return round((self.net.now - self._capture_t0) * 1e6) & 0xFFFFFFFF
+        return self.clock_start_us + round((self.net.now - self._capture_t0) * 1e6)
 
     def _write(self, data: bytes) -> None:
         if len(self._out) + len(data) > self.max_backlog_bytes:
@@ -595,7 +630,7 @@ class Basestation:
         self._capture_t0 = self.net.now
         self._start_seq = packet.seq
         self._host_seen_s = time.monotonic()
-        self._send(P.Ack(payload.TYPE, packet.seq or 0), packet.seq, time_us=0)
+        self._send(P.Ack(payload.TYPE, packet.seq or 0), packet.seq, time_us=self.clock_start_us)
 
     def _sim_operator(self, packet: P.Packet) -> None:
         """Emulator only: a scripted operator (``sensor_calibration.SimulatedOperator``, one per device and seed)
@@ -676,8 +711,8 @@ class Basestation:
                 return  # frames carrying the stop flag hold no data
             entries = tuple(P.FrameEntry(a, s.sample_time_us & 0xFFFFFFFF, s.q_int16)
                             for a, s in sorted(event.samples.items()))
-            t_us = round((event.frame_time_s - self._capture_t0) * 1e6)
-            self._send(P.FrameSamples(event.frame, t_us & 0xFFFFFFFF, entries, event.missing), None)
+            t_us = self.clock_start_us + round((event.frame_time_s - self._capture_t0) * 1e6)
+            self._send(P.FrameSamples(event.frame, t_us, entries, event.missing), None)
             self.stats["frames_sent"] += 1
             return
         packet, payload = event.packet, event.packet.payload

@@ -839,7 +839,7 @@ class BaseStationMac:
         self._frame = 0
         self._frame_start_local = 0.0
         self._samples: dict[int, Sample] = {}
-        self._last_time_us: dict[int, int] = {}
+        self._last_time_us: dict[int, tuple[int, float]] = {}  # device -> (last sample time µs, its arrival)
         self._stops_left = 0
         self._open = False
         self._burst: tuple[P.Packet, float] | None = None  # (Wake packet, basestation time it ends)
@@ -954,10 +954,11 @@ class BaseStationMac:
                 self.stats.duplicates += 1
                 return
             t_us = payload.sample_time_us
-            if payload.compact:
-                ref = self._last_time_us.get(src, int(arrival * 1e6))
+            if payload.compact:  # nearest where the device clock is now: its last sample plus our time since
+                last = self._last_time_us.get(src)
+                ref = int(arrival * 1e6) if last is None else last[0] + round((arrival - last[1]) * 1e6)
                 t_us = P.unwrap(t_us, _TIME_BITS, ref)
-            self._last_time_us[src] = t_us
+            self._last_time_us[src] = (t_us, arrival)
             self._samples[src] = Sample(t_us, payload.q_int16, arrival, rssi_dbm)
         elif not self.capturing:
             if (isinstance(payload, P.Ack) and payload.of_type == P.Wake.TYPE and self._burst is not None

@@ -36,6 +36,10 @@ API
   quaternion; worst angular error 0.01°), ``encode_smallest_three`` / ``decode_smallest_three`` over arrays.
   ``unwrap(value, bits, reference)`` turns a wrapped counter (24-bit sample time, 16-bit frame number) back into
   the full value nearest ``reference``.
+- Wrapping fields: every time on the wire (header ``time_us``, sample times, ``frame_time_us``) and the
+  FrameSamples frame number are sent modulo their field (``wrap32``: a µs clock's u32 wraps every 71.6 minutes),
+  so encoding never fails on a long-running clock; a receiver restores the full value with :class:`Unwrapper`
+  (a large backwards step is a wrap).
 """
 
 from __future__ import annotations
@@ -87,6 +91,7 @@ __all__ = [
     "StopCapture",
     "StreamDecoder",
     "Sync",
+    "Unwrapper",
     "Wake",
     "crc16",
     "decode",
@@ -99,6 +104,7 @@ __all__ = [
     "pack_smallest_three",
     "unpack_smallest_three",
     "unwrap",
+    "wrap32",
 ]
 
 #: Destination address meaning "every device".
@@ -114,6 +120,7 @@ _F_SRC, _F_DST, _F_SEQ, _F_TIME, _F_LEN = 0x01, 0x02, 0x04, 0x08, 0x10
 _F_RESERVED = 0xE0
 _CRC_BYTES = 2
 _COMPACT_TIME_BITS = 24
+_U32 = 0xFFFFFFFF
 _SMALLEST_THREE_SCALE = 16383.0 * math.sqrt(2.0)  # components of the smallest three lie in [-1/√2, 1/√2]
 
 
@@ -126,6 +133,29 @@ def unwrap(value: int, bits: int, reference: int) -> int:
     """The integer congruent to ``value`` modulo ``2**bits`` that is nearest to ``reference``."""
     span = 1 << bits
     return reference + ((value - reference + span // 2) % span) - span // 2
+
+
+def wrap32(value: int) -> int:
+    """A time or counter as its u32 wire field: ``value mod 2**32`` (the field wraps; negative values are refused
+    by the packing)."""
+    return value & _U32 if value >= 0 else value
+
+
+class Unwrapper:
+    """Turns a wrapping counter read in sequence (a u32 µs clock, a u32 frame number) back into the full,
+    monotonically increasing value: each reading is taken as the value congruent to it nearest the previous full
+    value, i.e. a step backwards by more than half the counter's span is a wrap (as every serial-time decoder reads
+    it). The first reading is taken as it is, or nearest ``reference`` when given. Holds for readings less than half
+    a span (35.8 minutes of a µs clock) apart."""
+
+    def __init__(self, bits: int = 32, reference: int | None = None) -> None:
+        self.bits = bits
+        self.last = reference
+
+    def __call__(self, value: int) -> int:
+        full = value if self.last is None else unwrap(value, self.bits, self.last)
+        self.last = full
+        return full
 
 
 # --------------------------------------------------------------------------------------------- quaternion codec
@@ -266,7 +296,7 @@ class Orientation(Payload):
 
     ``compact=True`` (type 0x03, 9 bytes): smallest-three quaternion (48 bits, ≤ 0.01° from ``q_int16``) and
     ``sample_time_us`` modulo 2**24 (decode yields the wrapped value; :func:`unwrap` restores it).
-    ``compact=False`` (type 0x02, 12 bytes): the int16 quaternion exactly and a 32-bit time."""
+    ``compact=False`` (type 0x02, 12 bytes): the int16 quaternion exactly and the time modulo 2**32."""
 
     TYPE: ClassVar[int] = 0x02
     COMPACT_TYPE: ClassVar[int] = 0x03
@@ -287,7 +317,7 @@ class Orientation(Payload):
             packed = pack_smallest_three(self.q_int16)
             t = self.sample_time_us & ((1 << _COMPACT_TIME_BITS) - 1)
             return packed.to_bytes(6, "little") + _pack_struct("<I", t)[:3]
-        return _pack_struct("<4hI", *self.q_int16, self.sample_time_us)
+        return _pack_struct("<4hI", *self.q_int16, wrap32(self.sample_time_us))
 
     @classmethod
     def unpack(cls, type_byte: int, body: bytes) -> Payload:
@@ -480,7 +510,7 @@ class RawSamples(Payload):
     def pack(self) -> bytes:
         n = len(self.time_us)
         counts = np.array(self.counts, dtype=np.int64).reshape(-1)
-        return (_pack_struct("<IIB", self.first, self.captured, n) + _pack_struct(f"<{n}I", *self.time_us)
+        return (_pack_struct("<IIB", self.first, self.captured, n) + _pack_struct(f"<{n}I", *map(wrap32, self.time_us))
                 + _pack_12bit(counts))
 
     @classmethod
@@ -740,8 +770,8 @@ class Announce(Payload):
 
 @dataclass(frozen=True)
 class FrameEntry:
-    """One device's sample in a :class:`FrameSamples`: ``address``, 32-bit device-clock ``sample_time_us``,
-    ``q_int16``."""
+    """One device's sample in a :class:`FrameSamples`: ``address``, device-clock ``sample_time_us`` (sent modulo
+    2**32), ``q_int16``."""
 
     address: int
     sample_time_us: int
@@ -753,8 +783,9 @@ class FrameEntry:
 
 @dataclass(frozen=True)
 class FrameSamples(Payload):
-    """Basestation → host: TDMA frame ``frame`` (32-bit, unwrapped) started at basestation time ``frame_time_us``,
-    with the samples heard (``entries``, 13 bytes each) and the addresses of devices that were not (``missing``)."""
+    """Basestation → host: TDMA frame ``frame`` (the unwrapped frame count, sent modulo 2**32) started at capture-clock
+    time ``frame_time_us`` (sent modulo 2**32), with the samples heard (``entries``, 13 bytes each) and the
+    addresses of devices that were not (``missing``). The host unwraps both (:class:`Unwrapper`)."""
 
     TYPE: ClassVar[int] = 0x50
     frame: int
@@ -768,8 +799,8 @@ class FrameSamples(Payload):
 
     def pack(self) -> bytes:
         _check(len(self.entries) <= 255 and len(self.missing) <= 255, "at most 255 entries and 255 missing")
-        parts = [_pack_struct("<IIB", self.frame, self.frame_time_us, len(self.entries))]
-        parts += [_pack_struct("<BI4h", e.address, e.sample_time_us, *e.q_int16) for e in self.entries]
+        parts = [_pack_struct("<IIB", wrap32(self.frame), wrap32(self.frame_time_us), len(self.entries))]
+        parts += [_pack_struct("<BI4h", e.address, wrap32(e.sample_time_us), *e.q_int16) for e in self.entries]
         parts.append(_pack_struct(f"<B{len(self.missing)}B", len(self.missing), *self.missing))
         return b"".join(parts)
 
@@ -831,6 +862,8 @@ def encode(packet: Packet) -> bytes:
     for bit, name, code in _HEADER_FIELDS:
         value = getattr(packet, name)
         if value is not None:
+            if name == "time_us":
+                value = wrap32(value)
             flags |= bit
             fmt += code
             values.append(value)
