@@ -436,10 +436,12 @@ def _cmd_devices(args: argparse.Namespace) -> int:
             raise LinkError(f"no devices answered on {args.port}")
         print(f"{'id':>3}  {'serial':>10}  {'firmware':>8}  {'battery':>8}  {'charge':>6}  {'left idle':>9}  "
               f"{'left capt.':>10}  {'link':>4}  config")
+        statuses = net.statuses(d.address for d in devices)  # pipelined: one radio exchange each, not one round trip
+        configs = net.configs(d.address for d in devices)
         for d in devices:
-            status = net.status(d.address)
+            status = statuses[d.address]
             config = " ".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}"
-                              for k, v in net.config(d.address).items())
+                              for k, v in configs[d.address].items())
             charge = "?" if status.charge is None else f"{status.charge:.0%}"
             print(f"{d.address:>3}  {d.serial:>10x}  {d.firmware_version >> 8:>5}.{d.firmware_version & 0xFF:<2}  "
                   f"{status.battery_mv / 1e3:>7.2f}V  {charge:>6}  {_duration(status.time_left_s):>9}  "

@@ -101,9 +101,12 @@ RETRY_S = 0.3
 _NOISE_RETRY_GAP_S = 0.02  # a request is re-sent at most this often when line noise hits while it waits
 #: Clock-sync round trips longer than this are not used (a delayed answer maps the capture clock wrongly).
 MAX_SYNC_RTT_S = 0.02
-#: Requests in flight at once when several are pipelined (:meth:`Network.configs`): each has its own ``seq``,
-#: so well inside the 255 sequence numbers that an answer to an earlier try could still carry.
-MAX_OUTSTANDING = 16
+#: Requests in flight at once when a batch is sent (:meth:`Network.configs`, :meth:`Network.statuses`). The protocol
+#: allows several (each has its own ``seq``; the basestation keeps each by device and ``seq``), but the devices'
+#: half-duplex CSMA radio does not gain from it: the basestation's next request collides with the last one's answer
+#: (15 devices' configurations: 0.73 s one at a time, 0.83 s two and 0.86 s four in flight, 1.4 s sixteen, with
+#: retries; bench/README.md). One at a time, so a batch only shares the retry loop; raise it for a link that queues.
+MAX_OUTSTANDING = 1
 
 
 @dataclass(frozen=True)
@@ -429,6 +432,20 @@ class _Capture:
         )
 
 
+_CONFIG_REQUEST_KEY_BYTES = 160  # keys asked in one ConfigGet, at most (the request must fit a radio packet)
+
+
+def _key_batch(keys: list[str]) -> list[str]:
+    """The first keys of ``keys`` that one :class:`protocol.ConfigGet` asks for (at least one)."""
+    size, n = 0, 0
+    for key in keys:
+        size += 1 + len(key.encode("utf-8"))
+        if n and size > _CONFIG_REQUEST_KEY_BYTES:
+            break
+        n += 1
+    return keys[:n]
+
+
 @dataclass
 class _InFlight:
     """A request sent and not yet answered (:meth:`Network._requests`)."""
@@ -440,6 +457,7 @@ class _InFlight:
     sent_s: float
     deadline_s: float
     tries: int = 1
+    noise: bool = False  # line noise destroyed a packet since the last try
 
     @property
     def target(self) -> str:
@@ -628,16 +646,20 @@ class Network(QueuedSource):
                 self._launch(i, requests[i], wait_s, active)
             while active:
                 now = time.monotonic()
-                noise = self._line_errors() != errors
-                errors = self._line_errors()
+                if self._line_errors() != errors:  # a packet destroyed: any answer waited for may have been it
+                    errors = self._line_errors()
+                    for fl in active.values():
+                        fl.noise = True
                 for seq, fl in active.items():
                     if now >= fl.deadline_s:
                         raise LinkError(f"no answer from {fl.target} to {type(fl.payload).__name__} within "
                                         f"{wait_s:g} s")
-                    if now >= fl.sent_s + RETRY_S or (noise and now >= fl.sent_s + _NOISE_RETRY_GAP_S):
+                    if now >= fl.sent_s + RETRY_S or (fl.noise and now >= fl.sent_s + _NOISE_RETRY_GAP_S):
                         _, fl.sent_s = self._send(fl.payload, fl.dst, seq)
                         fl.tries += 1
-                next_s = min(min(fl.sent_s + RETRY_S, fl.deadline_s) for fl in active.values())
+                        fl.noise = False
+                next_s = min(min(fl.sent_s + (_NOISE_RETRY_GAP_S if fl.noise else RETRY_S), fl.deadline_s)
+                             for fl in active.values())
                 try:
                     packet, arrival_s = self._answers.get(timeout=min(max(next_s - now, 1e-3), 0.01))
                 except queue.Empty:
@@ -718,18 +740,23 @@ class Network(QueuedSource):
         return self.configs([device])[device]
 
     def configs(self, devices: Iterable[int]) -> dict[int, dict[str, int | float | str | bytes]]:
-        """Every configuration value of each of ``devices``: their key lists, then every value, each batch of
-        requests pipelined (up to :data:`MAX_OUTSTANDING` in flight; the radio carries them one after another, so
-        the listing costs about one radio exchange per value instead of one serial and radio round trip)."""
+        """Every configuration value of each of ``devices``: their key lists, then the values, several keys per
+        :class:`protocol.ConfigGet` (a device answers as many as fit one radio packet; the rest are asked again)
+        and the requests to all devices pipelined (:meth:`_requests`), so the listing costs a few radio exchanges
+        per device instead of one serial and radio round trip per value."""
         devices = [int(d) for d in devices]
         answers = self._requests([(protocol.ConfigGet(CONFIG_KEYS), d, protocol.ConfigValue) for d in devices])
-        keys = {d: [k for k in str(a[0].payload.value).split(",") if k]
-                for d, a in zip(devices, answers, strict=True)}
-        wanted = [(d, k) for d in devices for k in keys[d]]
-        values = self._requests([(protocol.ConfigGet(k), d, protocol.ConfigValue) for d, k in wanted])
+        left = {d: [k for k in str(a[0].payload.value).split(",") if k] for d, a in zip(devices, answers, strict=True)}
         out: dict[int, dict[str, int | float | str | bytes]] = {d: {} for d in devices}
-        for (d, k), (packet, *_) in zip(wanted, values, strict=True):
-            out[d][k] = packet.payload.value
+        while asking := [(d, _key_batch(keys)) for d, keys in left.items() if keys]:
+            answers = self._requests([(protocol.ConfigGet(ks[0], tuple(ks[1:])), d, protocol.ConfigValue)
+                                      for d, ks in asking])
+            for (d, asked), (packet, *_) in zip(asking, answers, strict=True):
+                items = packet.payload.items
+                if [k for k, _ in items] != asked[: len(items)]:
+                    raise LinkError(f"device {d} answered keys {[k for k, _ in items]} to a request for {asked}")
+                out[d].update(items)
+                del left[d][: len(items)]
         return out
 
     def set_config(self, device: int, key: str, value: int | float | str | bytes) -> None:

@@ -566,11 +566,19 @@ class DeviceMac:
             delay = self.rng.random() * payload.window_ms / 1000.0
             self.csma.send(P.Packet(P.Announce(self.source.serial, self.source.firmware_version), src=self.address),
                            delay_s=delay)
-        elif isinstance(payload, P.ConfigGet):
-            try:
-                self._reply(packet, P.ConfigValue(payload.key, self.source.config_get(payload.key)))
-            except Orient2Error as exc:
-                self._reply(packet, P.Nack(payload.TYPE, packet.seq or 0, f"cannot read {payload.key}: {exc}"[:255]))
+        elif isinstance(payload, P.ConfigGet):  # several keys: as many values as fit one packet, in order
+            items = []
+            for key in payload.keys:
+                try:
+                    items.append((key, self.source.config_get(key)))
+                except Orient2Error as exc:
+                    self._reply(packet, P.Nack(payload.TYPE, packet.seq or 0, f"cannot read {key}: {exc}"[:255]))
+                    return
+                reply = P.Packet(P.ConfigValue.of(items), src=self.address, dst=packet.src, seq=packet.seq)
+                if len(items) > 1 and P.encoded_size(reply) > self.radio.phy.max_packet_bytes:
+                    items.pop()
+                    break
+            self._reply(packet, P.ConfigValue.of(items))
         elif isinstance(payload, P.ConfigSet):
             try:
                 self.source.config_set(payload.key, payload.value)

@@ -47,6 +47,7 @@ from __future__ import annotations
 import binascii
 import math
 import struct
+from collections.abc import Sequence
 from dataclasses import astuple, dataclass, field
 from typing import ClassVar
 
@@ -332,19 +333,31 @@ class Orientation(Payload):
 
 @dataclass(frozen=True)
 class ConfigGet(Payload):
-    """Host → device: read configuration ``key``; the device answers with :class:`ConfigValue`."""
+    """Host → device: read configuration ``key``, and the keys in ``more`` after it (one request for several
+    values: the keys follow one another, each length-prefixed); the device answers with one :class:`ConfigValue`
+    holding, in order, as many of them as fit its packet (at least the first), and the host asks again for the rest."""
 
     TYPE: ClassVar[int] = 0x10
     key: str
+    more: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "more", tuple(self.more))
+
+    @property
+    def keys(self) -> tuple[str, ...]:
+        return (self.key, *self.more)
 
     def pack(self) -> bytes:
-        return _pack_text(self.key, "config key")
+        return b"".join(_pack_text(k, "config key") for k in self.keys)
 
     @classmethod
     def unpack(cls, type_byte: int, body: bytes) -> Payload:
-        key, pos = _unpack_text(body, 0, "config key")
-        _check(pos == len(body), "ConfigGet has trailing bytes")
-        return cls(key)
+        keys, pos = [], 0
+        while pos < len(body) or not keys:
+            key, pos = _unpack_text(body, pos, "config key")
+            keys.append(key)
+        return cls(keys[0], tuple(keys[1:]))
 
 
 _VALUE_TAGS = {bool: b"?", int: b"i", float: b"f", str: b"s", bytes: b"b"}
@@ -362,6 +375,17 @@ def _pack_value(value: bool | int | float | str | bytes) -> bytes:
     raw = value.encode("utf-8") if isinstance(value, str) else value
     _check(len(raw) <= 255, f"config value is {len(raw)} bytes long, at most 255 fit")
     return _VALUE_TAGS[type(value)] + bytes([len(raw)]) + raw
+
+
+def _value_end(body: bytes, pos: int) -> int:
+    """Where the tagged value starting at ``body[pos]`` ends (values are self-delimiting)."""
+    tag = body[pos : pos + 1]
+    if tag == b"?":
+        return pos + 2
+    if tag in (b"i", b"f"):
+        return pos + 9
+    _check(tag in (b"s", b"b") and pos + 1 < len(body), f"unknown or truncated config value tag {tag!r}")
+    return pos + 2 + body[pos + 1]
 
 
 def _unpack_value(body: bytes, pos: int) -> bool | int | float | str | bytes:
@@ -408,9 +432,39 @@ class ConfigSet(_KeyValue):
 
 @dataclass(frozen=True)
 class ConfigValue(_KeyValue):
-    """Device → host: the value of ``key`` (the answer to :class:`ConfigGet`); same layout as ConfigSet."""
+    """Device → host: the value of ``key`` (the answer to :class:`ConfigGet`); same layout as ConfigSet, followed by
+    the further (key, value) pairs in ``more`` when several keys were asked for."""
 
     TYPE: ClassVar[int] = 0x12
+    more: tuple[tuple[str, bool | int | float | str | bytes], ...] = ()
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "more", tuple((k, v) for k, v in self.more))
+
+    @classmethod
+    def of(cls, items: Sequence[tuple[str, bool | int | float | str | bytes]]) -> ConfigValue:
+        """The answer holding ``items`` (at least one (key, value) pair), in order."""
+        _check(len(items) >= 1, "a ConfigValue holds at least one value")
+        return cls(items[0][0], items[0][1], tuple(items[1:]))
+
+    @property
+    def items(self) -> tuple[tuple[str, bool | int | float | str | bytes], ...]:
+        return ((self.key, self.value), *self.more)
+
+    def pack(self) -> bytes:
+        return b"".join(_pack_text(k, "config key") + _pack_value(v) for k, v in self.items)
+
+    @classmethod
+    def unpack(cls, type_byte: int, body: bytes) -> Payload:
+        items, pos = [], 0
+        while pos < len(body) or not items:
+            key, pos = _unpack_text(body, pos, "config key")
+            _check(pos < len(body), "config value missing")
+            end = _value_end(body, pos)
+            _check(end <= len(body), "config value truncated")
+            items.append((key, _unpack_value(body[:end], pos)))
+            pos = end
+        return cls.of(items)
 
 
 @dataclass(frozen=True)
