@@ -389,7 +389,8 @@ def _cmd_basestation(args: argparse.Namespace) -> int:
             print(f"basestation: no 15-device layout for {args.motion} ({exc}); using its moving joints",
                   file=sys.stderr)
     net = simulated_network(args.simulate, motion=args.motion, joints=joints, loss=args.loss, burst_len=args.burst,
-                            seed=args.seed, eeprom_dir=args.eeprom_dir, charge=args.charge)
+                            seed=args.seed, eeprom_dir=args.eeprom_dir, charge=args.charge,
+                            clock_start_us=args.clock_start_us)
     if args.miscalibrate is not None:
         from orient2_core.device.sensor_calibration import miscalibrate
         from orient2_core.errors import DeviceError
@@ -398,7 +399,7 @@ def _cmd_basestation(args: argparse.Namespace) -> int:
             raise DeviceError("--miscalibrate needs firmware devices: give --motion")
         for address, device in net.devices.items():  # errors the devices' EEPROM calibration does not know
             miscalibrate(device.source, args.miscalibrate * 1000 + address)
-    station = Basestation(net)
+    station = Basestation(net, clock_start_us=args.clock_start_us)
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: station.shutdown())
     print(station.path, flush=True)
@@ -732,6 +733,9 @@ def _build_parser() -> argparse.ArgumentParser:
     p.add_argument("--miscalibrate", type=_integer(0), metavar="SEED",
                    help="inject sensor errors (gain ±10 %%, offset ±5 %% of the ADC span, seeded) the devices' "
                    "stored calibration does not know, for `orient2 calibrate` to recover (with --motion)")
+    p.add_argument("--clock-start-us", type=_integer(0, 2**32 - 1), default=0, metavar="US",
+                   help="test aid: every capture clock and device clock starts at this many µs, e.g. 4292967296 "
+                   "(3 s before the u32 wrap at 2^32) to see a capture cross the wrap at once (default 0)")
     p.set_defaults(func=_cmd_basestation)
 
     p = sub.add_parser("devices", help="discover the devices behind a basestation: ids, firmware, config, battery "

@@ -149,3 +149,38 @@ def test_a_take_recorded_across_the_wrap_bakes_with_the_right_duration(tmp_path)
     assert baked.animation.n_frames == pytest.approx(3.0 * 30 + 1, abs=1)
     assert baked.animation.duration_s == pytest.approx(3.0, abs=1 / 30)
     np.testing.assert_allclose(np.diff(baked.times_s), 1 / 30, atol=1e-9)
+
+
+def test_the_emulator_cli_starts_its_clocks_where_asked_and_a_stream_crosses_the_wrap():
+    import json
+    import signal
+
+    from test_basestation import start_cli
+
+    base, path = start_cli("--simulate", "3", "--clock-start-us", str(WRAP_US - 1_500_000))
+    try:
+        run = subprocess.run([sys.executable, "-m", "orient2_core.cli", "stream", "--port", path, "--seconds", "3",
+                              "--json", "--quiet"], cwd=REPO, capture_output=True, text=True, timeout=60,
+                             stdin=subprocess.DEVNULL)
+    finally:
+        base.send_signal(signal.SIGINT)
+        base.wait(timeout=10)
+    assert run.returncode == 0, run.stderr
+    stats = json.loads(run.stdout)
+    assert stats["frames_expected"] == stats["frames_received"] >= 2.5 * RATE_HZ and stats["loss_fraction"] == 0
+    assert 0 < stats["latency_ms"]["p50"] < 40 and stats["latency_ms"]["max"] < 250, stats["latency_ms"]
+    bad = subprocess.run([sys.executable, "-m", "orient2_core.cli", "basestation", "--simulate", "1",
+                          "--clock-start-us", str(WRAP_US)], cwd=REPO, capture_output=True, text=True, timeout=30)
+    assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1  # past the u32: refused in one line
+
+
+def test_raw_samples_read_across_the_device_clock_wrap_keep_increasing():
+    clip = REPO / "examples" / "data" / "cmu_02_01.bvh"
+    start_us = WRAP_US - 1_000_000  # the device clock wraps within the read (it starts as the emulator does)
+    with Basestation(simulated_network(1, motion=clip, clock_start_us=start_us)) as station, \
+            Network.open(station.path) as link:
+        t_s, counts = link.read_raw(1, 2.0)
+    rate_hz = 256.0
+    assert len(t_s) == round(2.0 * rate_hz) and counts.shape == (len(t_s), 9)
+    np.testing.assert_allclose(np.diff(t_s), 1 / rate_hz, atol=2e-6)
+    assert t_s[0] * 1e6 < WRAP_US < t_s[-1] * 1e6
