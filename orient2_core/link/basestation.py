@@ -79,7 +79,7 @@ import threading
 import time
 import tty
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -158,10 +158,8 @@ class _ClockStart:
         return self._shift(self._source.latest_output())
 
     def raw_samples(self) -> Any:
-        import dataclasses
-
         block = self._source.raw_samples()
-        return dataclasses.replace(block, t_s=block.t_s + self._offset_s)
+        return replace(block, t_s=block.t_s + self._offset_s)
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self._source, name)
