@@ -566,11 +566,19 @@ class DeviceMac:
             delay = self.rng.random() * payload.window_ms / 1000.0
             self.csma.send(P.Packet(P.Announce(self.source.serial, self.source.firmware_version), src=self.address),
                            delay_s=delay)
-        elif isinstance(payload, P.ConfigGet):
-            try:
-                self._reply(packet, P.ConfigValue(payload.key, self.source.config_get(payload.key)))
-            except Orient2Error as exc:
-                self._reply(packet, P.Nack(payload.TYPE, packet.seq or 0, f"cannot read {payload.key}: {exc}"[:255]))
+        elif isinstance(payload, P.ConfigGet):  # several keys: as many values as fit one packet, in order
+            items = []
+            for key in payload.keys:
+                try:
+                    items.append((key, self.source.config_get(key)))
+                except Orient2Error as exc:
+                    self._reply(packet, P.Nack(payload.TYPE, packet.seq or 0, f"cannot read {key}: {exc}"[:255]))
+                    return
+                reply = P.Packet(P.ConfigValue.of(items), src=self.address, dst=packet.src, seq=packet.seq)
+                if len(items) > 1 and P.encoded_size(reply) > self.radio.phy.max_packet_bytes:
+                    items.pop()
+                    break
+            self._reply(packet, P.ConfigValue.of(items))
         elif isinstance(payload, P.ConfigSet):
             try:
                 self.source.config_set(payload.key, payload.value)
@@ -839,7 +847,7 @@ class BaseStationMac:
         self._frame = 0
         self._frame_start_local = 0.0
         self._samples: dict[int, Sample] = {}
-        self._last_time_us: dict[int, int] = {}
+        self._last_time_us: dict[int, tuple[int, float]] = {}  # device -> (last sample time µs, its arrival)
         self._stops_left = 0
         self._open = False
         self._burst: tuple[P.Packet, float] | None = None  # (Wake packet, basestation time it ends)
@@ -954,10 +962,11 @@ class BaseStationMac:
                 self.stats.duplicates += 1
                 return
             t_us = payload.sample_time_us
-            if payload.compact:
-                ref = self._last_time_us.get(src, int(arrival * 1e6))
+            if payload.compact:  # nearest where the device clock is now: its last sample plus our time since
+                last = self._last_time_us.get(src)
+                ref = int(arrival * 1e6) if last is None else last[0] + round((arrival - last[1]) * 1e6)
                 t_us = P.unwrap(t_us, _TIME_BITS, ref)
-            self._last_time_us[src] = t_us
+            self._last_time_us[src] = (t_us, arrival)
             self._samples[src] = Sample(t_us, payload.q_int16, arrival, rssi_dbm)
         elif not self.capturing:
             if (isinstance(payload, P.Ack) and payload.of_type == P.Wake.TYPE and self._burst is not None

@@ -36,6 +36,10 @@ API
   quaternion; worst angular error 0.01°), ``encode_smallest_three`` / ``decode_smallest_three`` over arrays.
   ``unwrap(value, bits, reference)`` turns a wrapped counter (24-bit sample time, 16-bit frame number) back into
   the full value nearest ``reference``.
+- Wrapping fields: every time on the wire (header ``time_us``, sample times, ``frame_time_us``) and the
+  FrameSamples frame number are sent modulo their field (``wrap32``: a µs clock's u32 wraps every 71.6 minutes),
+  so encoding never fails on a long-running clock; a receiver restores the full value with :class:`Unwrapper`
+  (a large backwards step is a wrap).
 """
 
 from __future__ import annotations
@@ -43,6 +47,7 @@ from __future__ import annotations
 import binascii
 import math
 import struct
+from collections.abc import Sequence
 from dataclasses import astuple, dataclass, field
 from typing import ClassVar
 
@@ -87,6 +92,7 @@ __all__ = [
     "StopCapture",
     "StreamDecoder",
     "Sync",
+    "Unwrapper",
     "Wake",
     "crc16",
     "decode",
@@ -99,6 +105,7 @@ __all__ = [
     "pack_smallest_three",
     "unpack_smallest_three",
     "unwrap",
+    "wrap32",
 ]
 
 #: Destination address meaning "every device".
@@ -114,6 +121,7 @@ _F_SRC, _F_DST, _F_SEQ, _F_TIME, _F_LEN = 0x01, 0x02, 0x04, 0x08, 0x10
 _F_RESERVED = 0xE0
 _CRC_BYTES = 2
 _COMPACT_TIME_BITS = 24
+_U32 = 0xFFFFFFFF
 _SMALLEST_THREE_SCALE = 16383.0 * math.sqrt(2.0)  # components of the smallest three lie in [-1/√2, 1/√2]
 
 
@@ -126,6 +134,29 @@ def unwrap(value: int, bits: int, reference: int) -> int:
     """The integer congruent to ``value`` modulo ``2**bits`` that is nearest to ``reference``."""
     span = 1 << bits
     return reference + ((value - reference + span // 2) % span) - span // 2
+
+
+def wrap32(value: int) -> int:
+    """A time or counter as its u32 wire field: ``value mod 2**32`` (the field wraps; negative values are refused
+    by the packing)."""
+    return value & _U32 if value >= 0 else value
+
+
+class Unwrapper:
+    """Turns a wrapping counter read in sequence (a u32 µs clock, a u32 frame number) back into the full,
+    monotonically increasing value: each reading is taken as the value congruent to it nearest the previous full
+    value, i.e. a step backwards by more than half the counter's span is a wrap (as every serial-time decoder reads
+    it). The first reading is taken as it is, or nearest ``reference`` when given. Holds for readings less than half
+    a span (35.8 minutes of a µs clock) apart."""
+
+    def __init__(self, bits: int = 32, reference: int | None = None) -> None:
+        self.bits = bits
+        self.last = reference
+
+    def __call__(self, value: int) -> int:
+        full = value if self.last is None else unwrap(value, self.bits, self.last)
+        self.last = full
+        return full
 
 
 # --------------------------------------------------------------------------------------------- quaternion codec
@@ -266,7 +297,7 @@ class Orientation(Payload):
 
     ``compact=True`` (type 0x03, 9 bytes): smallest-three quaternion (48 bits, ≤ 0.01° from ``q_int16``) and
     ``sample_time_us`` modulo 2**24 (decode yields the wrapped value; :func:`unwrap` restores it).
-    ``compact=False`` (type 0x02, 12 bytes): the int16 quaternion exactly and a 32-bit time."""
+    ``compact=False`` (type 0x02, 12 bytes): the int16 quaternion exactly and the time modulo 2**32."""
 
     TYPE: ClassVar[int] = 0x02
     COMPACT_TYPE: ClassVar[int] = 0x03
@@ -287,7 +318,7 @@ class Orientation(Payload):
             packed = pack_smallest_three(self.q_int16)
             t = self.sample_time_us & ((1 << _COMPACT_TIME_BITS) - 1)
             return packed.to_bytes(6, "little") + _pack_struct("<I", t)[:3]
-        return _pack_struct("<4hI", *self.q_int16, self.sample_time_us)
+        return _pack_struct("<4hI", *self.q_int16, wrap32(self.sample_time_us))
 
     @classmethod
     def unpack(cls, type_byte: int, body: bytes) -> Payload:
@@ -302,19 +333,31 @@ class Orientation(Payload):
 
 @dataclass(frozen=True)
 class ConfigGet(Payload):
-    """Host → device: read configuration ``key``; the device answers with :class:`ConfigValue`."""
+    """Host → device: read configuration ``key``, and the keys in ``more`` after it (one request for several
+    values: the keys follow one another, each length-prefixed); the device answers with one :class:`ConfigValue`
+    holding, in order, as many of them as fit its packet (at least the first), and the host asks again for the rest."""
 
     TYPE: ClassVar[int] = 0x10
     key: str
+    more: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "more", tuple(self.more))
+
+    @property
+    def keys(self) -> tuple[str, ...]:
+        return (self.key, *self.more)
 
     def pack(self) -> bytes:
-        return _pack_text(self.key, "config key")
+        return b"".join(_pack_text(k, "config key") for k in self.keys)
 
     @classmethod
     def unpack(cls, type_byte: int, body: bytes) -> Payload:
-        key, pos = _unpack_text(body, 0, "config key")
-        _check(pos == len(body), "ConfigGet has trailing bytes")
-        return cls(key)
+        keys, pos = [], 0
+        while pos < len(body) or not keys:
+            key, pos = _unpack_text(body, pos, "config key")
+            keys.append(key)
+        return cls(keys[0], tuple(keys[1:]))
 
 
 _VALUE_TAGS = {bool: b"?", int: b"i", float: b"f", str: b"s", bytes: b"b"}
@@ -332,6 +375,17 @@ def _pack_value(value: bool | int | float | str | bytes) -> bytes:
     raw = value.encode("utf-8") if isinstance(value, str) else value
     _check(len(raw) <= 255, f"config value is {len(raw)} bytes long, at most 255 fit")
     return _VALUE_TAGS[type(value)] + bytes([len(raw)]) + raw
+
+
+def _value_end(body: bytes, pos: int) -> int:
+    """Where the tagged value starting at ``body[pos]`` ends (values are self-delimiting)."""
+    tag = body[pos : pos + 1]
+    if tag == b"?":
+        return pos + 2
+    if tag in (b"i", b"f"):
+        return pos + 9
+    _check(tag in (b"s", b"b") and pos + 1 < len(body), f"unknown or truncated config value tag {tag!r}")
+    return pos + 2 + body[pos + 1]
 
 
 def _unpack_value(body: bytes, pos: int) -> bool | int | float | str | bytes:
@@ -378,9 +432,39 @@ class ConfigSet(_KeyValue):
 
 @dataclass(frozen=True)
 class ConfigValue(_KeyValue):
-    """Device → host: the value of ``key`` (the answer to :class:`ConfigGet`); same layout as ConfigSet."""
+    """Device → host: the value of ``key`` (the answer to :class:`ConfigGet`); same layout as ConfigSet, followed by
+    the further (key, value) pairs in ``more`` when several keys were asked for."""
 
     TYPE: ClassVar[int] = 0x12
+    more: tuple[tuple[str, bool | int | float | str | bytes], ...] = ()
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "more", tuple((k, v) for k, v in self.more))
+
+    @classmethod
+    def of(cls, items: Sequence[tuple[str, bool | int | float | str | bytes]]) -> ConfigValue:
+        """The answer holding ``items`` (at least one (key, value) pair), in order."""
+        _check(len(items) >= 1, "a ConfigValue holds at least one value")
+        return cls(items[0][0], items[0][1], tuple(items[1:]))
+
+    @property
+    def items(self) -> tuple[tuple[str, bool | int | float | str | bytes], ...]:
+        return ((self.key, self.value), *self.more)
+
+    def pack(self) -> bytes:
+        return b"".join(_pack_text(k, "config key") + _pack_value(v) for k, v in self.items)
+
+    @classmethod
+    def unpack(cls, type_byte: int, body: bytes) -> Payload:
+        items, pos = [], 0
+        while pos < len(body) or not items:
+            key, pos = _unpack_text(body, pos, "config key")
+            _check(pos < len(body), "config value missing")
+            end = _value_end(body, pos)
+            _check(end <= len(body), "config value truncated")
+            items.append((key, _unpack_value(body[:end], pos)))
+            pos = end
+        return cls.of(items)
 
 
 @dataclass(frozen=True)
@@ -480,7 +564,7 @@ class RawSamples(Payload):
     def pack(self) -> bytes:
         n = len(self.time_us)
         counts = np.array(self.counts, dtype=np.int64).reshape(-1)
-        return (_pack_struct("<IIB", self.first, self.captured, n) + _pack_struct(f"<{n}I", *self.time_us)
+        return (_pack_struct("<IIB", self.first, self.captured, n) + _pack_struct(f"<{n}I", *map(wrap32, self.time_us))
                 + _pack_12bit(counts))
 
     @classmethod
@@ -740,8 +824,8 @@ class Announce(Payload):
 
 @dataclass(frozen=True)
 class FrameEntry:
-    """One device's sample in a :class:`FrameSamples`: ``address``, 32-bit device-clock ``sample_time_us``,
-    ``q_int16``."""
+    """One device's sample in a :class:`FrameSamples`: ``address``, device-clock ``sample_time_us`` (sent modulo
+    2**32), ``q_int16``."""
 
     address: int
     sample_time_us: int
@@ -753,8 +837,9 @@ class FrameEntry:
 
 @dataclass(frozen=True)
 class FrameSamples(Payload):
-    """Basestation → host: TDMA frame ``frame`` (32-bit, unwrapped) started at basestation time ``frame_time_us``,
-    with the samples heard (``entries``, 13 bytes each) and the addresses of devices that were not (``missing``)."""
+    """Basestation → host: TDMA frame ``frame`` (the unwrapped frame count, sent modulo 2**32) started at capture-clock
+    time ``frame_time_us`` (sent modulo 2**32), with the samples heard (``entries``, 13 bytes each) and the
+    addresses of devices that were not (``missing``). The host unwraps both (:class:`Unwrapper`)."""
 
     TYPE: ClassVar[int] = 0x50
     frame: int
@@ -768,8 +853,8 @@ class FrameSamples(Payload):
 
     def pack(self) -> bytes:
         _check(len(self.entries) <= 255 and len(self.missing) <= 255, "at most 255 entries and 255 missing")
-        parts = [_pack_struct("<IIB", self.frame, self.frame_time_us, len(self.entries))]
-        parts += [_pack_struct("<BI4h", e.address, e.sample_time_us, *e.q_int16) for e in self.entries]
+        parts = [_pack_struct("<IIB", wrap32(self.frame), wrap32(self.frame_time_us), len(self.entries))]
+        parts += [_pack_struct("<BI4h", e.address, wrap32(e.sample_time_us), *e.q_int16) for e in self.entries]
         parts.append(_pack_struct(f"<B{len(self.missing)}B", len(self.missing), *self.missing))
         return b"".join(parts)
 
@@ -831,6 +916,8 @@ def encode(packet: Packet) -> bytes:
     for bit, name, code in _HEADER_FIELDS:
         value = getattr(packet, name)
         if value is not None:
+            if name == "time_us":
+                value = wrap32(value)
             flags |= bit
             fmt += code
             values.append(value)
