@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING, Any
 
 from orient2_core import __version__
 from orient2_core.errors import Orient2Error, OutputError, one_line
-from orient2_core.model.quat import EULER_ORDERS
+from orient2_core.model import EULER_ORDERS
 
 if TYPE_CHECKING:
     from orient2_core.body.mapping import Mapping
@@ -268,14 +268,14 @@ def _is_vmc(port: str) -> bool:
 def vmc_plugins(args: argparse.Namespace) -> list:
     """The frame plugins the command line asks for: one VMC sender per ``--vmc HOST:PORT``, the ``--log`` line
     log."""
-    from orient2_core.host.plugins import LineLog
-
     plugins: list = []
     if getattr(args, "vmc", None):
         from orient2_core.host.vmc import vmc_plugins as senders
 
         plugins = senders(args.vmc)
     if getattr(args, "log", None):
+        from orient2_core.host.plugins import LineLog
+
         plugins.append(LineLog(args.log, overwrite=getattr(args, "overwrite", False)))
     return plugins
 
@@ -493,9 +493,9 @@ def _charge_arg(text: str) -> float | dict[int, float]:
 
 def _cmd_devices(args: argparse.Namespace) -> int:
     from orient2_core.errors import LinkError
-    from orient2_core.host.network import Network
+    from orient2_core.host.source import open_network
 
-    with Network.open(args.port, timeout_s=args.timeout) as net:
+    with open_network(args.port, timeout_s=args.timeout) as net:
         devices = net.discover(args.window_ms)
         if net.stale_capture_stopped:
             print(f"stopped a capture an earlier host left running on {args.port}", file=sys.stderr)
@@ -526,9 +526,9 @@ def _duration(seconds: float | None) -> str:
 
 def _cmd_sleep(args: argparse.Namespace) -> int:
     from orient2_core.errors import LinkError
-    from orient2_core.host.network import Network
+    from orient2_core.host.source import open_network
 
-    with Network.open(args.port, timeout_s=args.timeout) as net:
+    with open_network(args.port, timeout_s=args.timeout) as net:
         ids = args.devices or [d.address for d in net.discover()]
         if not ids:
             raise LinkError(f"no devices answered on {args.port}")
@@ -539,9 +539,9 @@ def _cmd_sleep(args: argparse.Namespace) -> int:
 
 
 def _cmd_wake(args: argparse.Namespace) -> int:
-    from orient2_core.host.network import Network
+    from orient2_core.host.source import open_network
 
-    with Network.open(args.port, timeout_s=args.timeout) as net:
+    with open_network(args.port, timeout_s=args.timeout) as net:
         latency = net.wake(args.devices)
     for device, seconds in latency.items():
         print(f"device {device}: awake after {seconds * 1e3:.0f} ms")
@@ -553,12 +553,12 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
 
     from orient2_core.errors import DeviceError
     from orient2_core.host.calibration import ConsoleOperator, LinkDeviceAccess, LinkSimulatedOperator, run_procedure
-    from orient2_core.host.network import Network
+    from orient2_core.host.source import open_network
 
     if not args.simulated_operator and not sys.stdin.isatty():
         raise DeviceError("calibrate prompts an operator on the terminal, but stdin is not a terminal "
                           "(with an emulated basestation, pass --simulated-operator)")
-    with Network.open(args.port, timeout_s=args.timeout) as net:
+    with open_network(args.port, timeout_s=args.timeout) as net:
         access = LinkDeviceAccess(net, args.device)
         operator = (LinkSimulatedOperator(net, args.device, args.seed) if args.simulated_operator
                     else ConsoleOperator())
@@ -588,16 +588,17 @@ def _cmd_stream(args: argparse.Namespace) -> int:
     import time
 
     from orient2_core.errors import LinkError
-    from orient2_core.host.capture import StatusLine
     from orient2_core.host.source import open_source
 
-    status = None if args.quiet else StatusLine()
     plugins = vmc_plugins(args)
     if plugins and not args.skeleton:
         raise Orient2Error("--vmc and --log pose the frames: give --skeleton (and --map unless the layout is "
                          "suggested)")
     capture = None
     with open_source(args.port, timeout_s=args.timeout) as net:
+        from orient2_core.host.capture import StatusLine  # once the port is ours (a busy one is refused at once)
+
+        status = None if args.quiet else StatusLine()
         ids = args.devices or [d.address for d in net.discover()]
         if not ids:
             raise LinkError(f"no devices answered on {args.port}")

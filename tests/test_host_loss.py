@@ -54,6 +54,14 @@ def test_a_second_command_on_a_busy_port_is_refused_at_once_and_costs_the_captur
             assert second.returncode != 0 and took_s < 3.0, (second.stderr, took_s)
             lines = second.stderr.strip().splitlines()
             assert len(lines) == 1 and path in lines[0] and "busy" in lines[0], second.stderr
+        # the port is taken before the host proper (numpy) loads: a refusal costs an interpreter's start, nothing more
+        probe = ("import sys; from orient2_core.cli import main; rc = main(sys.argv[1:]); "
+                 "print(rc, 'numpy' in sys.modules)")
+        for args in (["devices"], ["stream", "--seconds", "1"]):
+            second = subprocess.run([sys.executable, "-c", probe, *args, "--port", path], cwd=REPO,
+                                    capture_output=True, text=True, timeout=30)
+            assert second.stdout.split() == ["1", "False"], (second.stdout, second.stderr)
+            assert "busy" in second.stderr, second.stderr
         out, err = stream.communicate(timeout=30)
         assert stream.returncode == 0, err
         stats = json.loads(out)

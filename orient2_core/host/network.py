@@ -69,7 +69,6 @@ from __future__ import annotations
 
 import abc
 import contextlib
-import errno
 import itertools
 import math
 import queue
@@ -85,6 +84,7 @@ import serial
 from numpy.typing import NDArray
 
 from orient2_core.errors import LinkError, ProtocolError
+from orient2_core.host.port import BAUDRATE, open_port
 from orient2_core.link import protocol
 from orient2_core.model import quat
 
@@ -95,7 +95,6 @@ __all__ = ["CONFIG_KEYS", "DeviceInfo", "DeviceStatus", "Frame", "LinkStats", "N
 CONFIG_KEYS = "keys"
 #: Bytes per calibration upload packet (well inside the radio's 255-byte packet limit).
 CALIBRATION_CHUNK_BYTES = 96
-_READ_TIMEOUT_S = 0.02
 #: A request whose answer has not come this long after it was sent is sent again (same ``seq``: idempotent).
 RETRY_S = 0.3
 _NOISE_RETRY_GAP_S = 0.02  # a request is re-sent at most this often when line noise hits while it waits
@@ -496,17 +495,11 @@ class Network(QueuedSource):
         self._reader.start()
 
     @classmethod
-    def open(cls, url: str, *, baudrate: int = 1_000_000, timeout_s: float = 2.0) -> Network:
-        """Open a serial device path or pyserial URL, exclusively: a port another program (another ``orient2``
-        command, the Blender add-on) holds is refused at once, so no second reader steals a capture's bytes
-        (raises :class:`LinkError` when it cannot be opened)."""
-        try:
-            port = serial.serial_for_url(url, baudrate=baudrate, timeout=_READ_TIMEOUT_S, exclusive=True)
-        except (serial.SerialException, OSError, ValueError) as exc:
-            if getattr(exc, "errno", None) in (errno.EAGAIN, errno.EWOULDBLOCK, errno.EACCES):
-                raise LinkError(f"{url} is busy: another program (another orient2 command?) has it open") from exc
-            raise LinkError(f"cannot open {url}: {exc}") from exc
-        return cls(port, timeout_s=timeout_s)
+    def open(cls, url: str, *, baudrate: int = BAUDRATE, timeout_s: float = 2.0) -> Network:
+        """Open a serial device path or pyserial URL, exclusively (:func:`~orient2_core.host.port.open_port`): a
+        port another program (another ``orient2`` command, the Blender add-on) holds is refused at once, so no second
+        reader steals a capture's bytes (raises :class:`LinkError` when it cannot be opened)."""
+        return cls(open_port(url, baudrate=baudrate), timeout_s=timeout_s)
 
     # ------------------------------------------------------------------------------------------- reader thread
 

@@ -12,11 +12,14 @@ from __future__ import annotations
 
 import queue
 from collections.abc import Callable, Iterable, Iterator
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
-from orient2_core.host.network import DeviceInfo, DeviceStatus, Frame, LinkStats, Network, PowerEvent
+from orient2_core.host.port import open_port
 
-__all__ = ["VMC_SCHEME", "CaptureSource", "open_source"]
+if TYPE_CHECKING:  # the host proper (numpy) loads only once a port is ours: see open_network
+    from orient2_core.host.network import DeviceInfo, DeviceStatus, Frame, LinkStats, Network, PowerEvent
+
+__all__ = ["VMC_SCHEME", "CaptureSource", "open_network", "open_source"]
 
 VMC_SCHEME = "vmc://"
 
@@ -54,11 +57,24 @@ class CaptureSource(Protocol):
     def __exit__(self, *exc: object) -> None: ...
 
 
+def open_network(url: str, *, timeout_s: float = 2.0) -> Network:
+    """The basestation on serial port or pyserial URL ``url``, its port taken (exclusively) before the rest of the
+    host is loaded: a busy port is refused in the time an interpreter takes to start, however loaded the machine."""
+    port = open_port(url)
+    try:
+        from orient2_core.host.network import Network
+
+        return Network(port, timeout_s=timeout_s)
+    except BaseException:
+        port.close()
+        raise
+
+
 def open_source(url: str, *, timeout_s: float = 2.0) -> CaptureSource:
     """Open ``url``: ``vmc://HOST:PORT`` listens for a VMC sender, anything else is a basestation's serial port
-    or pyserial URL (:meth:`Network.open`)."""
+    or pyserial URL (:func:`open_network`)."""
     if url.lower().startswith(VMC_SCHEME):
         from orient2_core.host.vmc import VmcSource
 
         return VmcSource.open(url, timeout_s=timeout_s)
-    return Network.open(url, timeout_s=timeout_s)
+    return open_network(url, timeout_s=timeout_s)

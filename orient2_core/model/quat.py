@@ -20,6 +20,8 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from orient2_core.model import EULER_ORDERS
+
 __all__ = [
     "EULER_ORDERS",
     "INT16_SCALE",
@@ -47,7 +49,6 @@ __all__ = [
 
 Array = NDArray[np.float64]
 
-EULER_ORDERS = ("XYZ", "XZY", "YXZ", "YZX", "ZXY", "ZYX")
 _AXIS_INDEX = {"X": 0, "Y": 1, "Z": 2}
 
 #: Fixed-point scale of the wire codec: component = round(value * INT16_SCALE).
