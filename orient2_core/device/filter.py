@@ -684,6 +684,14 @@ class OrientationFilter:
         _run(g, a, m, self._coef, self._state, out)
         return out
 
+    def snapshot(self) -> Array:
+        """The whole state (a copy), for :meth:`restore`: the firmware goes back to a tick with it."""
+        return self._state.copy()
+
+    def restore(self, state: Array) -> None:
+        """Return to a :meth:`snapshot` of this filter (same parameters and rate)."""
+        self._state[:] = state
+
     @property
     def q(self) -> Array:
         """The current estimate (w, x, y, z), sensor-to-NED."""

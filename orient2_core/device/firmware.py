@@ -25,7 +25,6 @@ stepped tick by tick.
 
 from __future__ import annotations
 
-import copy
 import os
 import warnings
 from collections import deque
@@ -63,16 +62,46 @@ class MotionSource(Protocol):
 @dataclass(eq=False)
 class _Chunk:
     """Sample ticks computed ahead: counter of the first, device-clock times, time since power-on, true signals,
-    the sensors' and filter's state before the first tick, raw counts and int16 outputs; ``done`` ticks reached."""
+    the sensors' and filter's state before the first tick (:func:`_snapshot`), raw counts and int16 outputs;
+    ``done`` ticks reached, ``raw_from`` the first reached tick not yet in the raw capture. ``times`` (the
+    device-clock times as floats), ``valid`` (past the gyros' turn-on) and ``emit`` (an output: valid and on the
+    output divisor's grid) are per tick, as Python lists: the ticks are handed out a few at a time."""
 
     first: int
     local: NDArray[np.float64]
     since_power_on_s: NDArray[np.float64]
     signals: tuple[Any, Any, Any]
-    state: tuple[SensorBoard, OrientationFilter]
+    state: Any
     raw: tuple[Any, Any, Any] = ()
     q_int16: NDArray[np.int16] = field(default_factory=lambda: np.zeros((0, 4), np.int16))
     done: int = 0
+    raw_from: int = 0
+    times: list[float] = field(default_factory=list)
+    valid: list[bool] = field(default_factory=list)
+    emit: list[bool] = field(default_factory=list)
+
+
+def _snapshot(sensors: SensorBoard, filt: OrientationFilter) -> tuple[Any, ...]:
+    """The state the sensors and the filter carry from one tick to the next, to go back to (:func:`_restore`):
+    each sensor model's attributes (the sampling code replaces its state arrays, never writes into them) and
+    noise-stream positions, and the filter's state vector."""
+    models = (sensors.gyro, sensors.accel, sensors.mag)
+    streams = tuple(r.bit_generator.state for r in sensors.rngs)
+    walk = sensors.gyro.walk_rng
+    return (tuple(vars(m).copy() for m in models), streams,
+            None if walk is None else walk.bit_generator.state, filt.snapshot())
+
+
+def _restore(sensors: SensorBoard, filt: OrientationFilter, state: tuple[Any, ...]) -> None:
+    """Put the sensors and the filter back to a :func:`_snapshot` (in place)."""
+    attrs, streams, walk, filter_state = state
+    for m, a in zip((sensors.gyro, sensors.accel, sensors.mag), attrs, strict=True):
+        vars(m).update(a)
+    for r, st in zip(sensors.rngs, streams, strict=True):
+        r.bit_generator.state = st
+    if walk is not None and sensors.gyro.walk_rng is not None:
+        sensors.gyro.walk_rng.bit_generator.state = walk
+    filt.restore(filter_state)
 
 
 def filter_params(config: DeviceConfig) -> FilterParams:
@@ -346,6 +375,7 @@ class Device(SupplyMixin):
         while self._counter < end:
             chunk = self._chunk
             if chunk is None or chunk.done == len(chunk.local):
+                self._flush_raw()
                 chunk = self._chunk = self._compute(self._counter, max(CHUNK, end - self._counter))
             lo, hi = chunk.done, min(len(chunk.local), end - chunk.first)
             self._release(chunk, lo, hi)
@@ -360,8 +390,11 @@ class Device(SupplyMixin):
         world = self.clock.global_time(local)
         sig = self.motion.evaluate(world)
         chunk = _Chunk(first, local, world - self._power_on_s, (sig.gyr_rad_s, sig.acc_m_s2, sig.mag_ut),
-                       (copy.deepcopy(self.sensors), copy.deepcopy(self.filter)))
+                       _snapshot(self.sensors, self.filter))
         chunk.raw, chunk.q_int16 = self._sense(chunk, n)
+        valid = chunk.since_power_on_s >= GYRO_STARTUP_S
+        chunk.times, chunk.valid = local.tolist(), valid.tolist()
+        chunk.emit = (valid & ((first + np.arange(n)) % self._image.config.output_divisor == 0)).tolist()
         return chunk
 
     def _sense(self, chunk: _Chunk, n: int) -> tuple[tuple[Any, Any, Any], NDArray[np.int16]]:
@@ -382,31 +415,41 @@ class Device(SupplyMixin):
         return (g, a, m), q_int16
 
     def _release(self, chunk: _Chunk, lo: int, hi: int) -> None:
-        """The device reaches ticks ``lo … hi − 1`` of ``chunk``: raw samples and outputs become visible."""
+        """The device reaches ticks ``lo … hi − 1`` of ``chunk``: outputs become visible (raw samples too, through
+        :meth:`_flush_raw`)."""
         if hi <= lo:
             return
         self._samples += hi - lo
-        rate = float(self._image.config.sample_rate_hz)
-        if self._raw is not None:
-            self._raw.append(RawBlock(chunk.local[lo:hi], *(x[lo:hi] for x in chunk.raw), rate))
-        valid = chunk.since_power_on_s[lo:hi] >= GYRO_STARTUP_S
         last = hi - 1
-        self._last_sample = (float(chunk.local[last]), chunk.q_int16[last]) if valid[-1] else None
-        divisor = self._image.config.output_divisor
-        for i in np.flatnonzero(valid & ((chunk.first + np.arange(lo, hi)) % divisor == 0)) + lo:
-            if len(self._outputs) == self._outputs.maxlen:
-                self._dropped += 1
-            self._outputs.append((float(chunk.local[i]), chunk.q_int16[i]))
+        self._last_sample = (chunk.times[last], chunk.q_int16[last]) if chunk.valid[last] else None
+        emit, outputs = chunk.emit, self._outputs
+        for i in range(lo, hi):
+            if emit[i]:
+                if len(outputs) == outputs.maxlen:
+                    self._dropped += 1
+                outputs.append((chunk.times[i], chunk.q_int16[i]))
+
+    def _flush_raw(self) -> None:
+        """Put the current chunk's reached ticks not yet kept into the raw capture (before the chunk is dropped or
+        replaced, the configuration changes, or the capture is read)."""
+        chunk = self._chunk
+        if chunk is None or self._raw is None or chunk.done <= chunk.raw_from:
+            return
+        lo, hi = chunk.raw_from, chunk.done
+        self._raw.append(RawBlock(chunk.local[lo:hi], *(x[lo:hi] for x in chunk.raw),
+                                  float(self._image.config.sample_rate_hz)))
+        chunk.raw_from = hi
 
     def _settle(self) -> None:
         """Drop the ticks computed ahead that the device has not reached: the sensors and filter go back to their
         state at the last tick reached (the chunk's start state, re-run over the reached ticks: each sensor's own
         noise stream gives the same counts in blocks of any size). Called before anything that changes what the
         next ticks would be (phase, configuration, calibration, motion, power, temperature)."""
+        self._flush_raw()
         chunk, self._chunk = self._chunk, None
         if chunk is None or chunk.done == len(chunk.local):
             return
-        self.sensors, self.filter = chunk.state
+        _restore(self.sensors, self.filter, chunk.state)
         if chunk.done:
             self._sense(chunk, chunk.done)
 
@@ -458,11 +501,14 @@ class Device(SupplyMixin):
     def capture_raw(self, enabled: bool = True) -> None:
         """Start (or stop) keeping the raw ADC counts of every sample for :meth:`raw_samples`."""
         self._raw = [] if enabled else None
+        if self._chunk is not None:  # from the next tick reached on
+            self._chunk.raw_from = self._chunk.done
 
     def raw_samples(self) -> RawBlock:
         """The raw counts sampled since capture started or since the last call."""
         if self._raw is None:
             raise DeviceError(f"device {self.device_id}: raw capture is off (call capture_raw(True) first)")
+        self._flush_raw()
         block = RawBlock.concatenate(self._raw, float(self._image.config.sample_rate_hz))
         self._raw = []
         return block
