@@ -17,10 +17,13 @@ Power (:mod:`~orient2_core.device.power`): the cell drains through :attr:`Device
 passes, at the mode the link layer sets; a device can sleep and be woken, and browns out at the cut-off voltage
 (then it stops sampling and answering until recharged). The charge persists beside an EEPROM file.
 
-The loop computes sample ticks ``CHUNK`` at a time ahead of the clock (motion, sensors and filter vectorised over
+The loop computes sample ticks a chunk at a time ahead of the clock (motion, sensors and filter vectorised over
 the chunk) and hands them out as time reaches them; anything that changes what the next ticks would be first rolls
 the sensors and filter back to the last tick reached, so outputs and raw counts are exactly those of a device
-stepped tick by tick.
+stepped tick by tick. A chunk reaches as far as the sample clock is expected to keep its phase (as long as the last
+phase lasted, a quarter more; or half as long again as the present one has), from ``CHUNK`` to ``MAX_CHUNK`` ticks:
+on the TDMA link the clock is re-phased whenever the drift moved it off the sync, and a call costs about the same
+for few ticks or many, so the chunk size only sets the speed, never a value.
 """
 
 from __future__ import annotations
@@ -50,9 +53,10 @@ from orient2_core.model.calibration import DeviceCalibration, RawBlock
 __all__ = ["OUTPUT_QUEUE", "Device", "MotionSource", "filter_params"]
 
 OUTPUT_QUEUE = 4096
-#: Sample ticks computed ahead at a time (motion, sensors and filter vectorised over them: a chunk of 64 costs
-#: little more than one tick).
+#: Sample ticks computed ahead at a time, at least and at most (motion, sensors and filter vectorised over them: a
+#: chunk of 64 costs little more than one tick).
 CHUNK = 64
+MAX_CHUNK = 1024
 
 
 class MotionSource(Protocol):
@@ -139,6 +143,7 @@ class Device(SupplyMixin):
         self._power_on_s = self.now_s
         self._dropped = self._samples = self._counter = 0
         self._phase_local = 0.0
+        self._phase_ticks = 0  # how many ticks the last phase of the sample clock lasted (sizes the chunks)
         self._last_sample: tuple[float, NDArray[np.int16]] | None = None
         self.power_cycle(start_s)
 
@@ -352,6 +357,7 @@ class Device(SupplyMixin):
         """Sample ticks from now on fall at ``local(t_s) + k / rate``; ``_counter`` is the next ``k``."""
         self._settle()
         self._phase_local = float(self.clock.local(t_s))
+        self._phase_ticks = self._counter
         self._counter = 0
         self._last_sample = None
 
@@ -376,11 +382,18 @@ class Device(SupplyMixin):
             chunk = self._chunk
             if chunk is None or chunk.done == len(chunk.local):
                 self._flush_raw()
-                chunk = self._chunk = self._compute(self._counter, max(CHUNK, end - self._counter))
+                chunk = self._chunk = self._compute(self._counter, max(end - self._counter, self._chunk_ticks()))
             lo, hi = chunk.done, min(len(chunk.local), end - chunk.first)
             self._release(chunk, lo, hi)
             chunk.done = hi
             self._counter = chunk.first + hi
+
+    def _chunk_ticks(self) -> int:
+        """How many ticks to compute ahead from ``_counter``: up to where the phase is expected to end (module
+        docstring), within ``CHUNK`` … ``MAX_CHUNK``."""
+        counter, expected = self._counter, self._phase_ticks * 5 // 4 + 8
+        ahead = expected - counter if counter < expected else counter // 2
+        return min(max(ahead, CHUNK), MAX_CHUNK)
 
     def _compute(self, first: int, n: int) -> _Chunk:
         """Ticks ``first … first + n − 1`` of the current sample clock, ahead of time: motion, sensors and filter,

@@ -183,16 +183,17 @@ class MotionTrack:
         else:
             tc = np.clip(t, self.times_s[0], self.times_s[-1])
             inside = ((t >= self.times_s[0]) & (t <= self.times_s[-1]))[:, None]
-            q = self._rot(tc)
-            gyr = np.where(inside, self._rot(tc, 1), 0.0)
-            pos = self._pos(tc)
-            acc_world = np.where(inside, self._pos(tc, 2), 0.0)
+            q, rate = self._rot.evaluate(tc)
+            gyr = np.where(inside, rate, 0.0)
+            pos, acc = self._pos.evaluate(tc, (0, 2))
+            acc_world = np.where(inside, acc, 0.0)
         world_to_sensor = quat.conjugate(q)
         mag_world = np.broadcast_to(self.earth.vector_ned(), (n, 3)).copy()
         for d in self.disturbances:
             mag_world = mag_world + d.field_ut(t, pos)
-        return SensorSignals(t, q, gyr, quat.rotate(world_to_sensor, acc_world - GRAVITY_NED),
-                             quat.rotate(world_to_sensor, mag_world), pos)
+        # both vectors into the sensor frame in one go (the same arithmetic per vector)
+        sensed = quat.rotate(world_to_sensor[:, None, :], np.stack([acc_world - GRAVITY_NED, mag_world], axis=1))
+        return SensorSignals(t, q, gyr, sensed[:, 0], sensed[:, 1], pos)
 
 
 def min_jerk(s: ArrayLike) -> Array:

@@ -155,10 +155,15 @@ def least_squares(residual: Callable[[Array], Array], x0: ArrayLike, *, x_scale:
 
 # --- cubic splines ------------------------------------------------------------------------------------------------
 
-def _ppoly_eval(breaks: Array, coeffs: Array, t: Array, order: int) -> Array:
+def _pieces(breaks: Array, t: Array) -> Array:
+    """The piece of each time ``t``: the last break at or before it, the end pieces extending outside."""
+    return np.clip(np.searchsorted(breaks, t, side="right") - 1, 0, len(breaks) - 2)
+
+
+def _ppoly_eval(breaks: Array, coeffs: Array, t: Array, order: int, i: Array | None = None) -> Array:
     """Evaluate the piecewise cubic ``coeffs`` (4, n − 1, ...) (highest power first, in t − breaks[i]) or its
-    ``order``-th derivative at ``t``; outside the breaks the end pieces extend."""
-    i = np.clip(np.searchsorted(breaks, t, side="right") - 1, 0, len(breaks) - 2)
+    ``order``-th derivative at ``t``; outside the breaks the end pieces extend. ``i``: the pieces, if known."""
+    i = _pieces(breaks, t) if i is None else i
     h = (t - breaks[i]).reshape((-1,) + (1,) * (coeffs.ndim - 2))
     c3, c2, c1, c0 = (coeffs[k][i] for k in range(4))
     if order == 0:
@@ -222,6 +227,12 @@ class CubicSpline:
     def __call__(self, t: ArrayLike, order: int = 0) -> Array:
         """Values (``order`` 0) or first/second derivatives at ``t`` (1-D); the end pieces extend outside."""
         return _ppoly_eval(self.x, self.coeffs, np.asarray(t, dtype=np.float64).reshape(-1), order)
+
+    def evaluate(self, t: ArrayLike, orders: tuple[int, ...]) -> tuple[Array, ...]:
+        """``self(t, order)`` for each of ``orders``, the pieces looked up once."""
+        t = np.asarray(t, dtype=np.float64).reshape(-1)
+        i = _pieces(self.x, t)
+        return tuple(_ppoly_eval(self.x, self.coeffs, t, order, i) for order in orders)
 
 
 def _skew(v: Array) -> Array:
@@ -321,14 +332,20 @@ class RotationSpline:
         return np.vstack([first, rates[:-1]]), rotvecs_dot
 
     def __call__(self, t: ArrayLike, order: int = 0) -> Array:
+        if order not in (0, 1):
+            raise ValueError(f"rotation spline order must be 0 or 1, got {order}")
+        return self.evaluate(t, rate=order == 1)[order]
+
+    def evaluate(self, t: ArrayLike, rate: bool = True) -> tuple[Array, Array | None]:
+        """The quaternions and (``rate``) the body-frame angular rates (rad/s) at ``t``, from one evaluation of the
+        rotation vector: ``(self(t, 0), self(t, 1))``."""
         t = np.asarray(t, dtype=np.float64).reshape(-1)
-        rv = _ppoly_eval(self.times_s, self.coeffs, t, 0)
-        if order == 0:
-            i = np.clip(np.searchsorted(self.times_s, t, side="right") - 1, 0, len(self.times_s) - 2)
-            return quat.multiply(self.q[i], quat.from_rotvec(rv))
-        if order == 1:
-            return np.einsum("ijk,ik->ij", _rotvec_dot_to_rate(rv), _ppoly_eval(self.times_s, self.coeffs, t, 1))
-        raise ValueError(f"rotation spline order must be 0 or 1, got {order}")
+        i = _pieces(self.times_s, t)
+        rv = _ppoly_eval(self.times_s, self.coeffs, t, 0, i)
+        q = quat.multiply(self.q[i], quat.from_rotvec(rv))
+        if not rate:
+            return q, None
+        return q, np.einsum("ijk,ik->ij", _rotvec_dot_to_rate(rv), _ppoly_eval(self.times_s, self.coeffs, t, 1, i))
 
 
 # --- zero-phase Butterworth ---------------------------------------------------------------------------------------
