@@ -30,6 +30,7 @@ MAC's TDMA schedule gives), ``"raw"`` (calibration: sampling, radio listening an
 
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any
@@ -184,13 +185,41 @@ def current_ma(mode: str, battery_v: float, params: PowerParams = PowerParams(),
     return float(sum(subsystem_currents(mode, battery_v, params, duty).values()))
 
 
+_CURVE_Q, _CURVE_V = LIPO_CURVE[:, 0].tolist(), LIPO_CURVE[:, 1].tolist()
+
+
+def _interp_float(x: float, xp: list[float], fp: list[float]) -> float:
+    """``np.interp`` of one float on a strictly increasing ``xp``, with numpy's arithmetic (the drain integrates
+    this once per step; numpy's call costs several microseconds for one value)."""
+    if x != x:
+        return x
+    j = bisect.bisect_right(xp, x) - 1
+    if j < 0:
+        return fp[0]
+    if j >= len(xp) - 1:
+        return fp[-1]
+    if xp[j] == x:
+        return fp[j]
+    slope = (fp[j + 1] - fp[j]) / (xp[j + 1] - xp[j])
+    y = slope * (x - xp[j]) + fp[j]
+    if y != y:  # numpy tries from the other end, then takes the flat value
+        y = slope * (x - xp[j + 1]) + fp[j + 1]
+        if y != y and fp[j] == fp[j + 1]:
+            y = fp[j]
+    return y
+
+
 def cell_voltage(charge: float | np.ndarray) -> Any:
     """Cell voltage under load at state of charge ``charge`` (fraction of nominal capacity)."""
+    if isinstance(charge, float):
+        return _interp_float(min(max(charge, 0.0), 1.0), _CURVE_Q, _CURVE_V)
     return np.interp(np.clip(charge, 0.0, 1.0), LIPO_CURVE[:, 0], LIPO_CURVE[:, 1])
 
 
 def charge_at_voltage(volts: float) -> float:
     """The state of charge at which the curve reaches ``volts`` (the curve rises monotonically)."""
+    if isinstance(volts, float):
+        return _interp_float(volts, _CURVE_V, _CURVE_Q)
     return float(np.interp(volts, LIPO_CURVE[:, 1], LIPO_CURVE[:, 0]))
 
 
