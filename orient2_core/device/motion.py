@@ -132,7 +132,8 @@ class MotionTrack:
     def from_animation(cls, animation: Animation, joint: str | int, *, offset: ArrayLike = (0.0, 0.0, 0.0),
                        mount: ArrayLike = (1.0, 0.0, 0.0, 0.0), length_scale_m: float | None = None,
                        earth: EarthField | None = None, disturbances: Sequence[Disturbance] = (),
-                       smooth_hz: float | None = 8.0) -> MotionTrack:
+                       smooth_hz: float | None = 8.0,
+                       kinematics: tuple[Array, Array] | None = None) -> MotionTrack:
         """The motion of a device strapped to ``joint`` of a Y-up clip (BVH), in NED.
 
         ``offset``: the device's position in the joint's local axes (clip units). ``mount``: sensor-to-joint
@@ -141,7 +142,8 @@ class MotionTrack:
         (+Z) faces north. ``smooth_hz``: cut-off of a zero-phase low-pass (4th-order Butterworth, the usual
         treatment of marker data in biomechanics) applied to the segment's position and orientation before they are
         differentiated — mocap jitter of a millimetre at 120 Hz would otherwise read as tens of m/s²; None keeps
-        the clip as it is.
+        the clip as it is. ``kinematics``: ``animation.forward_kinematics()`` when the caller has it already (one
+        clip worn by many devices).
         """
         if length_scale_m is None:
             length_scale_m = SUBJECT_HEIGHT_M / animation.skeleton.height()
@@ -150,7 +152,7 @@ class MotionTrack:
             raise DeviceError(f"joint index {j} out of range for a {len(animation.skeleton)}-joint skeleton")
         if not length_scale_m > 0:
             raise DeviceError(f"length_scale_m must be positive, got {length_scale_m}")
-        world_pos, world_rot = animation.forward_kinematics()
+        world_pos, world_rot = animation.forward_kinematics() if kinematics is None else kinematics
         rot = world_rot[:, j]
         pos_yup = world_pos[:, j] + quat.rotate(rot, np.asarray(offset, dtype=np.float64))
         q_yup = quat.multiply(rot, np.asarray(mount, dtype=np.float64))

@@ -231,12 +231,13 @@ def subject_devices(animation: Any, joints: Mapping[int, str | int], *, seed: in
         folder.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
     devices = []
+    kinematics = animation.forward_kinematics()  # once for every device
     for address in sorted(joints):
         joint = animation.skeleton.index(joints[address])
         axis = rng.normal(size=3)
         mount = quat.from_rotvec(axis / np.linalg.norm(axis) * np.radians(mount_deg) * rng.random())
         track = MotionTrack.from_animation(animation, joint, offset=_mid_segment(animation.skeleton, joint),
-                                           mount=mount)
+                                           mount=mount, kinematics=kinematics)
         image: Any = eeprom.EepromImage(eeprom.DeviceConfig(device_id=address, gyro_range_dps=gyro_range_dps,
                                                             accel_range_g=accel_range_g))
         if folder is not None:

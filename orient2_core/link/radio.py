@@ -221,28 +221,29 @@ class Channel:
 
     def _finish(self, tx: _Transmission) -> None:
         sync_start = tx.start_s + self.phy.preamble_bytes * self.phy.byte_s
-        src = tx.sender.address
-        jammed = any(a < tx.end_s and b > tx.start_s for a, b in self.interference)
+        sender, start, end = tx.sender, tx.start_s, tx.end_s
+        src = sender.address
+        jammed = any(a < end and b > start for a, b in self.interference)
+        # what else was on air meanwhile (a transmission a delivery below starts begins after ``end``)
+        overlapping = [o for o in self._active if o is not tx and o.start_s < end and o.end_s > start]
+        rssi_of, stats = self.rssi_dbm, self.stats
         received: Packet | None = None
         for rx in self.radios:
-            if rx is tx.sender:
+            ready = rx.rx_ready_s
+            if ready is None or ready > sync_start or rx is sender:
                 continue
-            if rx.rx_ready_s is None or rx.rx_ready_s > sync_start:
-                continue
-            rssi = self.rssi_dbm(src, rx.address)
-            overlapping = [o for o in self._active if o is not tx and o.sender is not rx
-                           and o.start_s < tx.end_s and o.end_s > tx.start_s]
-            if jammed or any(rssi - self.rssi_dbm(o.sender.address, rx.address) < self.capture_db
-                             for o in overlapping):
-                self.stats.collided += 1
+            rssi = rssi_of(src, rx.address)
+            if jammed or any(rssi - rssi_of(o.sender.address, rx.address) < self.capture_db
+                             for o in overlapping if o.sender is not rx):
+                stats.collided += 1
                 continue
             if self.loss.lost((src, rx.address), self.rng):
-                self.stats.lost += 1
+                stats.lost += 1
                 continue
-            self.stats.delivered += 1
+            stats.delivered += 1
             if received is None:
                 received = decode(tx.wire)
-            rx.deliver(received, tx.end_s, rssi)
+            rx.deliver(received, end, rssi)
 
 
 class Radio:
