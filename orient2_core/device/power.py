@@ -331,8 +331,19 @@ class PowerState:
             return True
         key = (self.mode, self.duty)
         if self._gauge_at is None or self._gauge_at[1] != key or self._gauge_at[0] - self.charge >= 0.002:
-            self._gauge_at = (self.charge, key, self.time_left_s())
+            # far from low, a bound decides as the gauge would: at most the cut-off's current all the way (the
+            # current only grows as the cell voltage falls), with a margin for the gauge's rounding
+            bound = self._time_left_at_least()
+            self._gauge_at = (self.charge, key, bound if bound > 1.01 * self.low_s else self.time_left_s())
         return self._gauge_at[2] <= self.low_s
+
+    def _time_left_at_least(self) -> float:
+        """A lower bound of :meth:`time_left_s` at the present mode, from one current evaluation."""
+        lo = charge_at_voltage(self.params.cutoff_v)
+        if self.browned_out or self.charge <= lo:
+            return 0.0
+        peak_ma = current_ma(self.mode, float(cell_voltage(lo)), self.params, self.duty)
+        return self.params.capacity_mah * 3600.0 * (self.charge - lo) / peak_ma
 
     def time_left_s(self, mode: str | None = None, duty: RadioDuty | None = None) -> float:
         """Seconds until the cut-off if the device stayed in ``mode`` (default: the present one) from now:
