@@ -132,9 +132,10 @@ def _cpu_duty(params: PowerParams) -> float:
     return min(1.0, params.cpu_active_s * params.sample_rate_hz)
 
 
-def subsystem_currents(mode: str, battery_v: float, params: PowerParams = PowerParams(),
-                       duty: RadioDuty | None = None) -> dict[str, float]:
-    """Current drawn from the cell by each subsystem (mA) in ``mode`` at cell voltage ``battery_v``.
+def subsystem_currents(mode: str, battery_v: float | np.ndarray, params: PowerParams = PowerParams(),
+                       duty: RadioDuty | None = None) -> dict[str, Any]:
+    """Current drawn from the cell by each subsystem (mA) in ``mode`` at cell voltage ``battery_v`` (an array of
+    voltages: the gyros' current per voltage, elementwise).
 
     Everything but the gyros runs from the 3.3 V rail through a linear regulator: its current is the cell current.
     The charge pump delivers ``gyro_count * gyro_ma`` at ``gyro_supply_v`` with ``pump_efficiency``, so it draws
@@ -149,7 +150,8 @@ def subsystem_currents(mode: str, battery_v: float, params: PowerParams = PowerP
     elif p.gyro_on_3v3:
         gyros = p.gyro_count * p.gyro_ma
     else:
-        gyros = gyro_out_w / (p.pump_efficiency * max(battery_v, 1e-3)) * 1e3
+        floor_v = np.maximum(battery_v, 1e-3) if isinstance(battery_v, np.ndarray) else max(battery_v, 1e-3)
+        gyros = gyro_out_w / (p.pump_efficiency * floor_v) * 1e3
     cpu = _cpu_duty(p) if awake else 0.0
     processor = cpu * p.cpu_run_ma + (1.0 - cpu) * p.cpu_sleep_ma
     # the bug: where the firmware would put the processor to sleep it idles; the paper measured the cost averaged
@@ -355,7 +357,8 @@ class PowerState:
             return 0.0
         q = np.linspace(lo, self.charge, _GAUGE_POINTS)
         v = cell_voltage(q)
-        inv = np.array([1.0 / current_ma(mode, float(x), self.params, duty) for x in v])
+        # current_ma at each voltage, elementwise (the same sum, in the same order, of the same terms)
+        inv = 1.0 / np.broadcast_to(sum(subsystem_currents(mode, v, self.params, duty).values()), v.shape)
         cap_mas = self.params.capacity_mah * 3600.0
         return float(cap_mas * np.sum(0.5 * (inv[1:] + inv[:-1]) * np.diff(q)))
 
