@@ -41,10 +41,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+# the simulation is timed on one core: BLAS threads only add hand-over costs to its small matrices (set before numpy)
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np
 
@@ -279,6 +283,7 @@ def run_clip(path: Path, loss: float, seed: int, workdir: Path) -> dict:
             "peak_segment_dps": round(peak_dps), "plausible_fraction": round(float(keep.mean()), 4),
             "loss_measured": round(cap.summary.loss_fraction, 5), "simulate_s": round(sim_s, 2),
             "simulated_s": round(simulated_s, 2), "realtime_ratio": round(simulated_s / sim_s, 2),
+            "setup_s": round(cap.setup_s, 3), "link_s": round(cap.link_s, 3),
             "steps": len(steps), "source_skate_cm_per_step": round(foot_slide_cm(clip, soles, steps, unit_m), 2),
             "saturation_episodes": len(recovery),
             "recovery_median_s": round(float(np.median(recovery)), 3) if recovery else None,
@@ -350,10 +355,16 @@ def main(argv: list[str] | None = None) -> int:
                   f"{rec}; loss {r['loss_measured']:.2%}; simulated {r['simulated_s']:.1f} s in "
                   f"{r['simulate_s']:.1f} s = {r['realtime_ratio']:.1f}x real time; source peak "
                   f"{r['peak_segment_dps']} °/s")
+            print(f"{'':<26} simulation: {r['simulated_s']:.2f} simulated s in {r['simulate_s']:.2f} s = "
+                  f"{r['realtime_ratio']:.1f}x real time (goal ≥ 10x; 15 devices, un-paced, full chain); "
+                  f"device set-up {r['setup_s'] / r['simulate_s']:.0%}, simulated link (radio, MAC, firmware) "
+                  f"{r['link_s'] / r['simulate_s']:.0%} of it")
         if results:
-            total = sum(r["simulated_s"] for r in results) / sum(r["simulate_s"] for r in results)
+            wall = sum(r["simulate_s"] for r in results)
+            total = sum(r["simulated_s"] for r in results) / wall
             print(f"\nsimulation (15 devices, full chain, un-paced): {total:.1f}x real time over all clips "
-                  f"(goal ≥ 10x)")
+                  f"(goal ≥ 10x); device set-up {sum(r['setup_s'] for r in results) / wall:.0%}, simulated link "
+                  f"{sum(r['link_s'] for r in results) / wall:.0%} of the wall time")
     return 0 if results and not skipped and all(r["goal_met"] for r in results) else 1
 
 

@@ -60,6 +60,8 @@ request, a discovery window) *and* everything produced so far has been written t
 buffer is drained); otherwise simulated time stands still. A host that reads slowly (or not at all) therefore
 holds the simulation back rather than falling behind it: nothing is ever dropped, and the host's own pauses cost
 no simulated time. Host-side latency figures mean nothing in this mode; ``stats["max_lag_ms"]`` stays 0.
+``stats["link_s"]``: wall seconds the loop spent running the simulated link (radio, MAC, device firmware), in
+either mode.
 
 Threads: :meth:`Basestation.serve_forever` runs the loop in the calling thread until :meth:`shutdown`; or use
 :meth:`start` (a background thread) and :meth:`close`. Fault hooks for tests and demos (``power_cycle``,
@@ -361,7 +363,7 @@ class Basestation:
         self._operators: dict[tuple[int, int], Any] = {}  # SimOperator: (device, seed) -> SimulatedOperator
         self._wor_s: dict[int, float] = {}  # the wake-on-radio interval each device was put to sleep with
         self.stats = {"host_packets": 0, "frames_sent": 0, "dropped_bytes": 0, "nacks": 0, "max_lag_ms": 0.0,
-                      "host_timeouts": 0}
+                      "host_timeouts": 0, "link_s": 0.0}
 
     # ------------------------------------------------------------------------------------------ life cycle
 
@@ -467,7 +469,10 @@ class Basestation:
             self._flush()
 
     def _advance(self) -> None:
-        for event in self.net.run_until(min(self.sim_now(), self.net.now + _MAX_STEP_S)):
+        t0 = time.perf_counter()
+        events = self.net.run_until(min(self.sim_now(), self.net.now + _MAX_STEP_S))
+        self.stats["link_s"] += time.perf_counter() - t0
+        for event in events:
             self._on_event(event)
 
     def _read_host(self) -> None:
@@ -665,9 +670,11 @@ class Basestation:
         if now < self._idle_due_s:
             return
         self._idle_due_s = now + _IDLE_RUN_S
+        t0 = time.perf_counter()
         for device in self.net.devices.values():
             if device.mode == "idle":
                 device.source.advance_to(device.clock.local(now))
+        self.stats["link_s"] += time.perf_counter() - t0
 
     # -------------------------------------------------------------------------------------- radio events
 

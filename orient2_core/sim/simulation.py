@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import os
 import threading
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -122,6 +123,10 @@ class SimulatedCapture:
     devices: list[Device]
     #: the calibration with the estimated heading, when the subject held the heading pose (``heading_s``)
     heading: Calibration | None = None
+    #: wall seconds spent making the devices (motion tracks, sensors, filters) and running the simulated link
+    #: (radio, MAC, firmware: ``Basestation.stats["link_s"]``), for the simulation's speed figures
+    setup_s: float = 0.0
+    link_s: float = 0.0
 
 
 def simulate_take(clip: str | os.PathLike[str] | Animation, out: str | os.PathLike[str], *,
@@ -152,7 +157,9 @@ def simulate_take(clip: str | os.PathLike[str] | Animation, out: str | os.PathLi
     if heading_s is not None:  # stance, then the heading pose (arms lowered), then back, then the clip
         worn, clip_start_s, window_b = _with_heading_pose(anim, lead_s + stance_s + 0.3, heading_s)
     worn = turned(worn, subject_heading_rad)
+    t0 = time.perf_counter()
     devices = subject_devices(worn, mapping.joints, seed=seed, raw=raw)
+    setup_s = time.perf_counter() - t0
     net = TdmaNetwork(devices, addresses=sorted(mapping.device_ids), loss=Bernoulli(loss) if loss else NoLoss(),
                       seed=seed)
     station = Basestation(net, paced=paced)
@@ -193,7 +200,7 @@ def simulate_take(clip: str | os.PathLike[str] | Animation, out: str | os.PathLi
                                              hold_s=min(1.0, clip_start_s))
         with TakeWriter.reopen(out) as writer:
             writer.append_positions(point, arrival, ned, source="simulated tracker")
-    return SimulatedCapture(anim, mapping, clip_start_s, summary, devices, heading)
+    return SimulatedCapture(anim, mapping, clip_start_s, summary, devices, heading, setup_s, station.stats["link_s"])
 
 
 @dataclass(frozen=True)
