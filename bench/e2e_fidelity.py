@@ -291,6 +291,16 @@ def run_clip(path: Path, loss: float, seed: int, workdir: Path) -> dict:
             "travels": travels, "methods": rows, "goals": goals, "goal_met": all(goals.values())}
 
 
+def load_kernels() -> None:
+    """Load the compiled kernels (numba's cache: zero-phase filter, sensors, orientation filter) before the first clip
+    is timed: a process start-up cost, not the simulation's."""
+    from orient2_core.device.eeprom import EepromImage
+    from orient2_core.device.firmware import Device
+    from orient2_core.device.motion import MotionTrack
+
+    Device(1, EepromImage(), MotionTrack.from_animation(read_bvh(GAIT_SKELETON), 0)).advance_to(0.1)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--clips", type=Path, default=None, help=f"folder of BVH clips (default {DEFAULT_CLIPS} and the "
@@ -307,6 +317,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"no .bvh clips in {args.clips}", file=sys.stderr)
         return 1
     results, skipped = [], []
+    load_kernels()
     with tempfile.TemporaryDirectory(prefix="orient2-e2e-") as tmp:
         if args.clips is None or args.locomotion:
             clips += write_locomotion(Path(tmp) / "locomotion")
