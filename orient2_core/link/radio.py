@@ -47,12 +47,14 @@ class Simulator:
 
     def schedule(self, t_s: float, fn: Callable[[], None]) -> None:
         """Run ``fn()`` at simulated time ``t_s`` (not before ``now``)."""
-        heapq.heappush(self._queue, (max(t_s, self.now), next(self._counter), fn))
+        now = self.now
+        heapq.heappush(self._queue, (now if now > t_s else t_s, next(self._counter), fn))
 
     def run_until(self, t_s: float) -> None:
         """Run every event due at or before ``t_s``, then set ``now = t_s``."""
-        while self._queue and self._queue[0][0] <= t_s:
-            t, _, fn = heapq.heappop(self._queue)
+        queue, pop = self._queue, heapq.heappop
+        while queue and queue[0][0] <= t_s:
+            t, _, fn = pop(queue)
             self.now = t
             fn()
         self.now = max(self.now, t_s)
@@ -198,6 +200,9 @@ class Channel:
         self.stats = ChannelStats()
         self.interference: list[tuple[float, float]] = []
         self._active: list[_Transmission] = []
+        # per packet: the sync word's offset, and how long any transmission can last
+        self._sync_offset_s = self.phy.preamble_bytes * self.phy.byte_s
+        self._longest_s = self.phy.airtime_s(self.phy.max_packet_bytes)
 
     def attach(self, radio: Radio) -> None:
         self.radios.append(radio)
@@ -212,7 +217,7 @@ class Channel:
         return any(tx.start_s <= now < tx.end_s and tx.sender is not radio for tx in self._active)
 
     def _start(self, tx: _Transmission) -> None:
-        horizon = tx.start_s - self.phy.airtime_s(self.phy.max_packet_bytes)
+        horizon = tx.start_s - self._longest_s
         self._active = [a for a in self._active if a.end_s > horizon]
         self._active.append(tx)
         self.stats.sent += 1
@@ -220,7 +225,7 @@ class Channel:
         self.sim.schedule(tx.end_s, lambda: self._finish(tx))
 
     def _finish(self, tx: _Transmission) -> None:
-        sync_start = tx.start_s + self.phy.preamble_bytes * self.phy.byte_s
+        sync_start = tx.start_s + self._sync_offset_s
         sender, start, end = tx.sender, tx.start_s, tx.end_s
         src = sender.address
         jammed = any(a < end and b > start for a, b in self.interference)
