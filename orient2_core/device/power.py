@@ -140,18 +140,28 @@ def subsystem_currents(mode: str, battery_v: float | np.ndarray, params: PowerPa
     Everything but the gyros runs from the 3.3 V rail through a linear regulator: its current is the cell current.
     The charge pump delivers ``gyro_count * gyro_ma`` at ``gyro_supply_v`` with ``pump_efficiency``, so it draws
     constant power from the cell. ``duty`` is the radio's (capture/raw); idle listens all the time."""
+    processor, bug, radio, accel, mag = _rail_currents(mode, params, duty)
+    return {"gyros": _gyro_current(mode, battery_v, params), "processor": processor, "silicon bug": bug,
+            "radio": radio, "accelerometer": accel, "magnetometer": mag}
+
+
+def _gyro_current(mode: str, battery_v: float | np.ndarray, p: PowerParams) -> Any:
+    """The gyros' current from the cell (mA): through the charge pump it follows the cell voltage."""
+    if mode == "sleep":
+        return 0.0
+    if p.gyro_on_3v3:
+        return p.gyro_count * p.gyro_ma
+    gyro_out_w = p.gyro_count * p.gyro_ma * 1e-3 * p.gyro_supply_v
+    floor_v = np.maximum(battery_v, 1e-3) if isinstance(battery_v, np.ndarray) else max(battery_v, 1e-3)
+    return gyro_out_w / (p.pump_efficiency * floor_v) * 1e3
+
+
+def _rail_currents(mode: str, p: PowerParams, duty: RadioDuty | None) -> tuple[float, float, float, float, float]:
+    """The other subsystems' currents (mA: processor, silicon bug, radio, accelerometer, magnetometer), which do not
+    depend on the cell voltage."""
     if mode not in MODES:
         raise ValueError(f"unknown power mode {mode!r} (one of {MODES})")
-    p = params
     awake = mode != "sleep"
-    gyro_out_w = p.gyro_count * p.gyro_ma * 1e-3 * p.gyro_supply_v
-    if not awake:
-        gyros = 0.0
-    elif p.gyro_on_3v3:
-        gyros = p.gyro_count * p.gyro_ma
-    else:
-        floor_v = np.maximum(battery_v, 1e-3) if isinstance(battery_v, np.ndarray) else max(battery_v, 1e-3)
-        gyros = gyro_out_w / (p.pump_efficiency * floor_v) * 1e3
     cpu = _cpu_duty(p) if awake else 0.0
     processor = cpu * p.cpu_run_ma + (1.0 - cpu) * p.cpu_sleep_ma
     # the bug: where the firmware would put the processor to sleep it idles; the paper measured the cost averaged
@@ -177,8 +187,7 @@ def subsystem_currents(mode: str, battery_v: float | np.ndarray, params: PowerPa
             mag += 2.0 * p.set_reset_a * p.set_reset_pulse_s * p.sample_rate_hz * 1e3
     else:
         accel, mag = p.accel_sleep_ma, 0.0
-    return {"gyros": gyros, "processor": processor, "silicon bug": bug, "radio": radio, "accelerometer": accel,
-            "magnetometer": mag}
+    return processor, bug, radio, accel, mag
 
 
 def current_ma(mode: str, battery_v: float, params: PowerParams = PowerParams(),
@@ -273,6 +282,8 @@ class PowerState:
     browned_out: bool = False
     used_mah: float = 0.0
     _gauge_at: tuple[float, Any, float] | None = field(default=None, repr=False, compare=False)
+    #: (mode, params, duty, the voltage-independent currents) of the last drain step
+    _rails: tuple[Any, ...] | None = field(default=None, repr=False, compare=False)
 
     @property
     def cell(self) -> LipoCell:
@@ -284,7 +295,13 @@ class PowerState:
 
     @property
     def current_ma(self) -> float:
-        return current_ma(self.mode, self.voltage_v, self.params, self.duty)
+        """:func:`current_ma` at the present charge (the same terms summed in the same order; the ones that do not
+        follow the voltage kept while mode, parameters and duty stay)."""
+        rails = self._rails
+        if rails is None or rails[0] != self.mode or rails[1] is not self.params or rails[2] is not self.duty:
+            rails = self._rails = (self.mode, self.params, self.duty,
+                                   _rail_currents(self.mode, self.params, self.duty))
+        return float(sum((_gyro_current(self.mode, self.voltage_v, self.params), *rails[3])))
 
     def subsystems(self) -> dict[str, float]:
         return subsystem_currents(self.mode, self.voltage_v, self.params, self.duty)
