@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from orient2_core.device import eeprom
+from orient2_core.device import eeprom, firmware
 from orient2_core.device.eeprom import EepromImage, EepromWarning
 from orient2_core.device.firmware import Device
 from orient2_core.device.motion import MotionTrack, servo_pitch_track
@@ -211,3 +211,30 @@ def test_corrupt_eeprom_is_kept_aside_and_reformatted(tmp_path: Path) -> None:
     assert d.status()["eeprom_defaulted"]
     assert (tmp_path / "dev3.eeprom.corrupt").read_bytes() == b"\x00" * 1024
     assert eeprom.load(path).config.device_id == 3
+
+
+def test_chunk_sizes_and_rollbacks_on_a_drifting_frame_grid_do_not_change_a_sample(monkeypatch) -> None:
+    # the TDMA pattern: a sample per 64 Hz frame on a clock 40 ppm off, the sample clock re-phased whenever it drifted
+    # 20 µs off the sync; the chunks computed ahead (sized to the expected phase, rolled back at each re-phase) must
+    # give exactly what one tick at a time gives
+    def run() -> tuple[list, list, object]:
+        d = _calibrated(8, servo_pitch_track(4.5))
+        d.capture_raw(True)
+        taken = [d.sample_at(k / 64.0 * (1.0 + 40e-6) + (k % 5) * 0.7e-6, 20e-6) for k in range(1, 260)]
+        return taken, d.outputs(), d.raw_samples()
+
+    (sa, oa, ra) = run()
+    monkeypatch.setattr(firmware, "CHUNK", 1)
+    monkeypatch.setattr(firmware, "MAX_CHUNK", 1)
+    (sb, ob, rb) = run()
+    times = np.array([s[0] for s in sa if s is not None])
+    grid = np.round(np.mod((times - times[0]) * 256.0, 1.0), 6)
+    assert len(np.unique(np.minimum(grid, 1.0 - grid))) > 3  # re-phased several times
+    assert len(sa) == len(sb) and len(oa) == len(ob) > 200
+    for x, y in zip(sa + oa, sb + ob, strict=True):
+        assert (x is None) == (y is None)
+        if x is not None:
+            assert x[0] == y[0]
+            np.testing.assert_array_equal(x[1], y[1])
+    for k in ("t_s", "gyro", "accel", "mag"):
+        np.testing.assert_array_equal(getattr(ra, k), getattr(rb, k))
