@@ -345,7 +345,7 @@ class Basestation:
         self._wake_r, self._wake_w = os.pipe()
         self._decoder = P.StreamDecoder()
         self._out = bytearray()
-        self._noise = b""  # fault hook: bytes to splice into the next packet sent
+        self._noise = b""  # fault hook: bytes to splice into the next frame sent
         self._calls: queue.Queue[Callable[[], None]] = queue.Queue()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -426,7 +426,8 @@ class Basestation:
 
     def inject_garbage(self, data: bytes, *, into_packet: bool = False) -> None:
         """Write raw bytes on the serial line toward the host: between two packets, or (``into_packet``) into the
-        middle of the next packet sent, as line noise hitting it would."""
+        middle of the next frame sent (FrameSamples: the packet whose loss the host counts), as line noise hitting it
+        would. (Not whichever packet comes next: that may be the Ack of a keep-alive the host happened to send.)"""
         if into_packet:
             self.call_soon(lambda: setattr(self, "_noise", bytes(data)))
         else:
@@ -526,7 +527,7 @@ class Basestation:
 
     def _send(self, payload: P.Payload, seq: int | None, src: int | None = None, time_us: int | None = None) -> None:
         data = P.encode_frame(P.Packet(payload, src=src, seq=seq, time_us=time_us))
-        if self._noise:
+        if self._noise and isinstance(payload, P.FrameSamples):
             data, self._noise = data[: len(data) // 2] + self._noise + data[len(data) // 2 :], b""
         self._write(data)
 
