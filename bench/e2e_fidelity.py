@@ -45,10 +45,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+# the simulation is timed on one core: BLAS threads only add hand-over costs to its small matrices (set before numpy)
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np
 
@@ -294,6 +298,7 @@ def run_clip(path: Path, loss: float, seed: int, workdir: Path) -> dict:
             "peak_segment_dps": round(peak_dps), "plausible_fraction": round(float(keep.mean()), 4),
             "loss_measured": round(cap.summary.loss_fraction, 5), "simulate_s": round(sim_s, 2),
             "simulated_s": round(simulated_s, 2), "realtime_ratio": round(simulated_s / sim_s, 2),
+            "setup_s": round(cap.setup_s, 3), "link_s": round(cap.link_s, 3),
             "steps": len(steps), "source_skate_cm_per_step": round(foot_slide_cm(clip, soles, steps, unit_m), 2),
             "plausible_steps": len(plausible_steps), "skate_plausible_cm_per_step": round(skate_plausible, 2),
             "saturation_episodes": len(recovery),
@@ -302,6 +307,16 @@ def run_clip(path: Path, loss: float, seed: int, workdir: Path) -> dict:
             "reference_lag_ms": {k: round(1000 * b.reference.lag_s, 1) if b.reference else None
                                  for k, b in (("stamped", anchored), ("estimated", estimated))},
             "travels": travels, "methods": rows, "goals": goals, "goal_met": all(goals.values())}
+
+
+def load_kernels() -> None:
+    """Load the compiled kernels (numba's cache: zero-phase filter, sensors, orientation filter) before the first clip
+    is timed: a process start-up cost, not the simulation's."""
+    from orient2_core.device.eeprom import EepromImage
+    from orient2_core.device.firmware import Device
+    from orient2_core.device.motion import MotionTrack
+
+    Device(1, EepromImage(), MotionTrack.from_animation(read_bvh(GAIT_SKELETON), 0)).advance_to(0.1)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -320,6 +335,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"no .bvh clips in {args.clips}", file=sys.stderr)
         return 1
     results, skipped = [], []
+    load_kernels()
     with tempfile.TemporaryDirectory(prefix="orient2-e2e-") as tmp:
         if args.clips is None or args.locomotion:
             clips += write_locomotion(Path(tmp) / "locomotion")
@@ -367,14 +383,19 @@ def main(argv: list[str] | None = None) -> int:
                   f"{r['steps']} planted steps (the source's own slide {r['source_skate_cm_per_step']:.2f} cm/step; "
                   f"{r['plausible_steps']} with the leg segments plausible: skate "
                   f"{r['skate_plausible_cm_per_step']:.2f} cm/step); "
-                  f"{rec}; loss {r['loss_measured']:.2%}; simulated {r['simulated_s']:.1f} s in "
-                  f"{r['simulate_s']:.1f} s = {r['realtime_ratio']:.1f}x real time; source peak "
+                  f"{rec}; loss {r['loss_measured']:.2%}; source peak "
                   f"{r['peak_segment_dps']} °/s; reference latency {r['reference_lag_ms']['stamped']} ms stamped, "
                   f"{r['reference_lag_ms']['estimated']} ms estimated")
+            print(f"{'':<26} simulation: {r['simulated_s']:.2f} simulated s in {r['simulate_s']:.2f} s = "
+                  f"{r['realtime_ratio']:.1f}x real time (goal ≥ 10x; 15 devices, un-paced, full chain); "
+                  f"device set-up {r['setup_s'] / r['simulate_s']:.0%}, simulated link (radio, MAC, firmware) "
+                  f"{r['link_s'] / r['simulate_s']:.0%} of it")
         if results:
-            total = sum(r["simulated_s"] for r in results) / sum(r["simulate_s"] for r in results)
+            wall = sum(r["simulate_s"] for r in results)
+            total = sum(r["simulated_s"] for r in results) / wall
             print(f"\nsimulation (15 devices, full chain, un-paced): {total:.1f}x real time over all clips "
-                  f"(goal ≥ 10x)")
+                  f"(goal ≥ 10x); device set-up {sum(r['setup_s'] for r in results) / wall:.0%}, simulated link "
+                  f"{sum(r['link_s'] for r in results) / wall:.0%} of the wall time")
     return 0 if results and not skipped and all(r["goal_met"] for r in results) else 1
 
 

@@ -132,7 +132,8 @@ class MotionTrack:
     def from_animation(cls, animation: Animation, joint: str | int, *, offset: ArrayLike = (0.0, 0.0, 0.0),
                        mount: ArrayLike = (1.0, 0.0, 0.0, 0.0), length_scale_m: float | None = None,
                        earth: EarthField | None = None, disturbances: Sequence[Disturbance] = (),
-                       smooth_hz: float | None = 8.0) -> MotionTrack:
+                       smooth_hz: float | None = 8.0,
+                       kinematics: tuple[Array, Array] | None = None) -> MotionTrack:
         """The motion of a device strapped to ``joint`` of a Y-up clip (BVH), in NED.
 
         ``offset``: the device's position in the joint's local axes (clip units). ``mount``: sensor-to-joint
@@ -141,7 +142,8 @@ class MotionTrack:
         (+Z) faces north. ``smooth_hz``: cut-off of a zero-phase low-pass (4th-order Butterworth, the usual
         treatment of marker data in biomechanics) applied to the segment's position and orientation before they are
         differentiated — mocap jitter of a millimetre at 120 Hz would otherwise read as tens of m/s²; None keeps
-        the clip as it is.
+        the clip as it is. ``kinematics``: ``animation.forward_kinematics()`` when the caller has it already (one
+        clip worn by many devices).
         """
         if length_scale_m is None:
             length_scale_m = SUBJECT_HEIGHT_M / animation.skeleton.height()
@@ -150,7 +152,7 @@ class MotionTrack:
             raise DeviceError(f"joint index {j} out of range for a {len(animation.skeleton)}-joint skeleton")
         if not length_scale_m > 0:
             raise DeviceError(f"length_scale_m must be positive, got {length_scale_m}")
-        world_pos, world_rot = animation.forward_kinematics()
+        world_pos, world_rot = animation.forward_kinematics() if kinematics is None else kinematics
         rot = world_rot[:, j]
         pos_yup = world_pos[:, j] + quat.rotate(rot, np.asarray(offset, dtype=np.float64))
         q_yup = quat.multiply(rot, np.asarray(mount, dtype=np.float64))
@@ -183,16 +185,17 @@ class MotionTrack:
         else:
             tc = np.clip(t, self.times_s[0], self.times_s[-1])
             inside = ((t >= self.times_s[0]) & (t <= self.times_s[-1]))[:, None]
-            q = self._rot(tc)
-            gyr = np.where(inside, self._rot(tc, 1), 0.0)
-            pos = self._pos(tc)
-            acc_world = np.where(inside, self._pos(tc, 2), 0.0)
+            q, rate = self._rot.evaluate(tc)
+            gyr = np.where(inside, rate, 0.0)
+            pos, acc = self._pos.evaluate(tc, (0, 2))
+            acc_world = np.where(inside, acc, 0.0)
         world_to_sensor = quat.conjugate(q)
         mag_world = np.broadcast_to(self.earth.vector_ned(), (n, 3)).copy()
         for d in self.disturbances:
             mag_world = mag_world + d.field_ut(t, pos)
-        return SensorSignals(t, q, gyr, quat.rotate(world_to_sensor, acc_world - GRAVITY_NED),
-                             quat.rotate(world_to_sensor, mag_world), pos)
+        # both vectors into the sensor frame in one go (the same arithmetic per vector)
+        sensed = quat.rotate(world_to_sensor[:, None, :], np.stack([acc_world - GRAVITY_NED, mag_world], axis=1))
+        return SensorSignals(t, q, gyr, sensed[:, 0], sensed[:, 1], pos)
 
 
 def min_jerk(s: ArrayLike) -> Array:

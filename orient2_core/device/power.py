@@ -30,6 +30,7 @@ MAC's TDMA schedule gives), ``"raw"`` (calibration: sampling, radio listening an
 
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any
@@ -131,24 +132,36 @@ def _cpu_duty(params: PowerParams) -> float:
     return min(1.0, params.cpu_active_s * params.sample_rate_hz)
 
 
-def subsystem_currents(mode: str, battery_v: float, params: PowerParams = PowerParams(),
-                       duty: RadioDuty | None = None) -> dict[str, float]:
-    """Current drawn from the cell by each subsystem (mA) in ``mode`` at cell voltage ``battery_v``.
+def subsystem_currents(mode: str, battery_v: float | np.ndarray, params: PowerParams = PowerParams(),
+                       duty: RadioDuty | None = None) -> dict[str, Any]:
+    """Current drawn from the cell by each subsystem (mA) in ``mode`` at cell voltage ``battery_v`` (an array of
+    voltages: the gyros' current per voltage, elementwise).
 
     Everything but the gyros runs from the 3.3 V rail through a linear regulator: its current is the cell current.
     The charge pump delivers ``gyro_count * gyro_ma`` at ``gyro_supply_v`` with ``pump_efficiency``, so it draws
     constant power from the cell. ``duty`` is the radio's (capture/raw); idle listens all the time."""
+    processor, bug, radio, accel, mag = _rail_currents(mode, params, duty)
+    return {"gyros": _gyro_current(mode, battery_v, params), "processor": processor, "silicon bug": bug,
+            "radio": radio, "accelerometer": accel, "magnetometer": mag}
+
+
+def _gyro_current(mode: str, battery_v: float | np.ndarray, p: PowerParams) -> Any:
+    """The gyros' current from the cell (mA): through the charge pump it follows the cell voltage."""
+    if mode == "sleep":
+        return 0.0
+    if p.gyro_on_3v3:
+        return p.gyro_count * p.gyro_ma
+    gyro_out_w = p.gyro_count * p.gyro_ma * 1e-3 * p.gyro_supply_v
+    floor_v = np.maximum(battery_v, 1e-3) if isinstance(battery_v, np.ndarray) else max(battery_v, 1e-3)
+    return gyro_out_w / (p.pump_efficiency * floor_v) * 1e3
+
+
+def _rail_currents(mode: str, p: PowerParams, duty: RadioDuty | None) -> tuple[float, float, float, float, float]:
+    """The other subsystems' currents (mA: processor, silicon bug, radio, accelerometer, magnetometer), which do not
+    depend on the cell voltage."""
     if mode not in MODES:
         raise ValueError(f"unknown power mode {mode!r} (one of {MODES})")
-    p = params
     awake = mode != "sleep"
-    gyro_out_w = p.gyro_count * p.gyro_ma * 1e-3 * p.gyro_supply_v
-    if not awake:
-        gyros = 0.0
-    elif p.gyro_on_3v3:
-        gyros = p.gyro_count * p.gyro_ma
-    else:
-        gyros = gyro_out_w / (p.pump_efficiency * max(battery_v, 1e-3)) * 1e3
     cpu = _cpu_duty(p) if awake else 0.0
     processor = cpu * p.cpu_run_ma + (1.0 - cpu) * p.cpu_sleep_ma
     # the bug: where the firmware would put the processor to sleep it idles; the paper measured the cost averaged
@@ -174,8 +187,7 @@ def subsystem_currents(mode: str, battery_v: float, params: PowerParams = PowerP
             mag += 2.0 * p.set_reset_a * p.set_reset_pulse_s * p.sample_rate_hz * 1e3
     else:
         accel, mag = p.accel_sleep_ma, 0.0
-    return {"gyros": gyros, "processor": processor, "silicon bug": bug, "radio": radio, "accelerometer": accel,
-            "magnetometer": mag}
+    return processor, bug, radio, accel, mag
 
 
 def current_ma(mode: str, battery_v: float, params: PowerParams = PowerParams(),
@@ -184,13 +196,41 @@ def current_ma(mode: str, battery_v: float, params: PowerParams = PowerParams(),
     return float(sum(subsystem_currents(mode, battery_v, params, duty).values()))
 
 
+_CURVE_Q, _CURVE_V = LIPO_CURVE[:, 0].tolist(), LIPO_CURVE[:, 1].tolist()
+
+
+def _interp_float(x: float, xp: list[float], fp: list[float]) -> float:
+    """``np.interp`` of one float on a strictly increasing ``xp``, with numpy's arithmetic (the drain integrates
+    this once per step; numpy's call costs several microseconds for one value)."""
+    if x != x:
+        return x
+    j = bisect.bisect_right(xp, x) - 1
+    if j < 0:
+        return fp[0]
+    if j >= len(xp) - 1:
+        return fp[-1]
+    if xp[j] == x:
+        return fp[j]
+    slope = (fp[j + 1] - fp[j]) / (xp[j + 1] - xp[j])
+    y = slope * (x - xp[j]) + fp[j]
+    if y != y:  # numpy tries from the other end, then takes the flat value
+        y = slope * (x - xp[j + 1]) + fp[j + 1]
+        if y != y and fp[j] == fp[j + 1]:
+            y = fp[j]
+    return y
+
+
 def cell_voltage(charge: float | np.ndarray) -> Any:
     """Cell voltage under load at state of charge ``charge`` (fraction of nominal capacity)."""
+    if isinstance(charge, float):
+        return _interp_float(min(max(charge, 0.0), 1.0), _CURVE_Q, _CURVE_V)
     return np.interp(np.clip(charge, 0.0, 1.0), LIPO_CURVE[:, 0], LIPO_CURVE[:, 1])
 
 
 def charge_at_voltage(volts: float) -> float:
     """The state of charge at which the curve reaches ``volts`` (the curve rises monotonically)."""
+    if isinstance(volts, float):
+        return _interp_float(volts, _CURVE_V, _CURVE_Q)
     return float(np.interp(volts, LIPO_CURVE[:, 1], LIPO_CURVE[:, 0]))
 
 
@@ -242,6 +282,8 @@ class PowerState:
     browned_out: bool = False
     used_mah: float = 0.0
     _gauge_at: tuple[float, Any, float] | None = field(default=None, repr=False, compare=False)
+    #: (mode, params, duty, the voltage-independent currents) of the last drain step
+    _rails: tuple[Any, ...] | None = field(default=None, repr=False, compare=False)
 
     @property
     def cell(self) -> LipoCell:
@@ -253,7 +295,13 @@ class PowerState:
 
     @property
     def current_ma(self) -> float:
-        return current_ma(self.mode, self.voltage_v, self.params, self.duty)
+        """:func:`current_ma` at the present charge (the same terms summed in the same order; the ones that do not
+        follow the voltage kept while mode, parameters and duty stay)."""
+        rails = self._rails
+        if rails is None or rails[0] != self.mode or rails[1] is not self.params or rails[2] is not self.duty:
+            rails = self._rails = (self.mode, self.params, self.duty,
+                                   _rail_currents(self.mode, self.params, self.duty))
+        return float(sum((_gyro_current(self.mode, self.voltage_v, self.params), *rails[3])))
 
     def subsystems(self) -> dict[str, float]:
         return subsystem_currents(self.mode, self.voltage_v, self.params, self.duty)
@@ -302,8 +350,19 @@ class PowerState:
             return True
         key = (self.mode, self.duty)
         if self._gauge_at is None or self._gauge_at[1] != key or self._gauge_at[0] - self.charge >= 0.002:
-            self._gauge_at = (self.charge, key, self.time_left_s())
+            # far from low, a bound decides as the gauge would: at most the cut-off's current all the way (the
+            # current only grows as the cell voltage falls), with a margin for the gauge's rounding
+            bound = self._time_left_at_least()
+            self._gauge_at = (self.charge, key, bound if bound > 1.01 * self.low_s else self.time_left_s())
         return self._gauge_at[2] <= self.low_s
+
+    def _time_left_at_least(self) -> float:
+        """A lower bound of :meth:`time_left_s` at the present mode, from one current evaluation."""
+        lo = charge_at_voltage(self.params.cutoff_v)
+        if self.browned_out or self.charge <= lo:
+            return 0.0
+        peak_ma = current_ma(self.mode, float(cell_voltage(lo)), self.params, self.duty)
+        return self.params.capacity_mah * 3600.0 * (self.charge - lo) / peak_ma
 
     def time_left_s(self, mode: str | None = None, duty: RadioDuty | None = None) -> float:
         """Seconds until the cut-off if the device stayed in ``mode`` (default: the present one) from now:
@@ -315,7 +374,8 @@ class PowerState:
             return 0.0
         q = np.linspace(lo, self.charge, _GAUGE_POINTS)
         v = cell_voltage(q)
-        inv = np.array([1.0 / current_ma(mode, float(x), self.params, duty) for x in v])
+        # current_ma at each voltage, elementwise (the same sum, in the same order, of the same terms)
+        inv = 1.0 / np.broadcast_to(sum(subsystem_currents(mode, v, self.params, duty).values()), v.shape)
         cap_mas = self.params.capacity_mah * 3600.0
         return float(cap_mas * np.sum(0.5 * (inv[1:] + inv[:-1]) * np.diff(q)))
 

@@ -61,6 +61,8 @@ request, a discovery window) *and* everything produced so far has been written t
 buffer is drained); otherwise simulated time stands still. A host that reads slowly (or not at all) therefore
 holds the simulation back rather than falling behind it: nothing is ever dropped, and the host's own pauses cost
 no simulated time. Host-side latency figures mean nothing in this mode; ``stats["max_lag_ms"]`` stays 0.
+``stats["link_s"]``: wall seconds the loop spent running the simulated link (radio, MAC, device firmware), in
+either mode.
 
 Threads: :meth:`Basestation.serve_forever` runs the loop in the calling thread until :meth:`shutdown`; or use
 :meth:`start` (a background thread) and :meth:`close`. Fault hooks for tests and demos (``power_cycle``,
@@ -257,12 +259,13 @@ def subject_devices(animation: Any, joints: Mapping[int, str | int], *, seed: in
         folder.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
     devices = []
+    kinematics = animation.forward_kinematics()  # once for every device
     for address in sorted(joints):
         joint = animation.skeleton.index(joints[address])
         axis = rng.normal(size=3)
         mount = quat.from_rotvec(axis / np.linalg.norm(axis) * np.radians(mount_deg) * rng.random())
         track = MotionTrack.from_animation(animation, joint, offset=_mid_segment(animation.skeleton, joint),
-                                           mount=mount)
+                                           mount=mount, kinematics=kinematics)
         image: Any = eeprom.EepromImage(eeprom.DeviceConfig(device_id=address, gyro_range_dps=gyro_range_dps,
                                                             accel_range_g=accel_range_g))
         if folder is not None:
@@ -374,7 +377,7 @@ class Basestation:
         self._wake_r, self._wake_w = os.pipe()
         self._decoder = P.StreamDecoder()
         self._out = bytearray()
-        self._noise = b""  # fault hook: bytes to splice into the next packet sent
+        self._noise = b""  # fault hook: bytes to splice into the next frame sent
         self._calls: queue.Queue[Callable[[], None]] = queue.Queue()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -392,7 +395,7 @@ class Basestation:
         self._operators: dict[tuple[int, int], Any] = {}  # SimOperator: (device, seed) -> SimulatedOperator
         self._wor_s: dict[int, float] = {}  # the wake-on-radio interval each device was put to sleep with
         self.stats = {"host_packets": 0, "frames_sent": 0, "dropped_bytes": 0, "nacks": 0, "max_lag_ms": 0.0,
-                      "host_timeouts": 0}
+                      "host_timeouts": 0, "link_s": 0.0}
 
     # ------------------------------------------------------------------------------------------ life cycle
 
@@ -455,7 +458,8 @@ class Basestation:
 
     def inject_garbage(self, data: bytes, *, into_packet: bool = False) -> None:
         """Write raw bytes on the serial line toward the host: between two packets, or (``into_packet``) into the
-        middle of the next packet sent, as line noise hitting it would."""
+        middle of the next frame sent (FrameSamples: the packet whose loss the host counts), as line noise hitting it
+        would. (Not whichever packet comes next: that may be the Ack of a keep-alive the host happened to send.)"""
         if into_packet:
             self.call_soon(lambda: setattr(self, "_noise", bytes(data)))
         else:
@@ -498,7 +502,10 @@ class Basestation:
             self._flush()
 
     def _advance(self) -> None:
-        for event in self.net.run_until(min(self.sim_now(), self.net.now + _MAX_STEP_S)):
+        t0 = time.perf_counter()
+        events = self.net.run_until(min(self.sim_now(), self.net.now + _MAX_STEP_S))
+        self.stats["link_s"] += time.perf_counter() - t0
+        for event in events:
             self._on_event(event)
 
     def _read_host(self) -> None:
@@ -553,7 +560,7 @@ class Basestation:
 
     def _send(self, payload: P.Payload, seq: int | None, src: int | None = None, time_us: int | None = None) -> None:
         data = P.encode_frame(P.Packet(payload, src=src, seq=seq, time_us=time_us))
-        if self._noise:
+        if self._noise and isinstance(payload, P.FrameSamples):
             data, self._noise = data[: len(data) // 2] + self._noise + data[len(data) // 2 :], b""
         self._write(data)
 
@@ -697,9 +704,11 @@ class Basestation:
         if now < self._idle_due_s:
             return
         self._idle_due_s = now + _IDLE_RUN_S
+        t0 = time.perf_counter()
         for device in self.net.devices.values():
             if device.mode == "idle":
                 device.source.advance_to(device.clock.local(now))
+        self.stats["link_s"] += time.perf_counter() - t0
 
     # -------------------------------------------------------------------------------------- radio events
 
