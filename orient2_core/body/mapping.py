@@ -58,6 +58,7 @@ __all__ = [
     "PRIORITY",
     "ROLES",
     "Mapping",
+    "check_header",
     "default_mapping_path",
     "load_mapping",
     "save_mapping",
@@ -81,6 +82,17 @@ PRIORITY: tuple[str, ...] = (
     "left_upper_arm", "right_upper_arm", "left_forearm", "right_forearm",
     "left_foot", "right_foot", "left_hand", "right_hand",
 )  # fmt: skip
+
+
+def check_header(data: object, fmt: str, version: int, what: str, source: str | None) -> str:
+    """Refuse a JSON document that is not ``fmt`` at ``version`` (:class:`MappingError` naming ``what`` and
+    ``source``); returns the `` in SOURCE`` suffix for the caller's own messages."""
+    where = f" in {source}" if source else ""
+    if not isinstance(data, AbcMapping) or data.get("format") != fmt:
+        raise MappingError(f"not an orient2 {what}{where} (expected \"format\": \"{fmt}\")")
+    if data.get("version") != version:
+        raise MappingError(f"unsupported {what} version {data.get('version')!r}{where} (this reads {version})")
+    return where
 
 
 @dataclass(frozen=True)
@@ -154,11 +166,7 @@ class Mapping:
 
     @classmethod
     def from_dict(cls, data: AbcMapping, *, source: str | None = None) -> Mapping:
-        where = f" in {source}" if source else ""
-        if not isinstance(data, AbcMapping) or data.get("format") != FORMAT:
-            raise MappingError(f"not an orient2 mapping{where} (expected \"format\": \"{FORMAT}\")")
-        if data.get("version") != VERSION:
-            raise MappingError(f"unsupported mapping version {data.get('version')!r}{where} (this reads {VERSION})")
+        where = check_header(data, FORMAT, VERSION, "mapping", source)
         joints: dict[int, str] = {}
         roles: dict[int, str] = {}
         entries = data.get("devices")

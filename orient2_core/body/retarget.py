@@ -60,7 +60,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from orient2_core.body import presets
-from orient2_core.body.mapping import suggest_layout
+from orient2_core.body.mapping import check_header, suggest_layout
 from orient2_core.body.presets import HUMANOID_ROLES, OPTIONAL_ROLES, REQUIRED_ROLES
 from orient2_core.errors import MappingError
 from orient2_core.files import write_atomic
@@ -120,11 +120,7 @@ class BoneMap:
 
     @classmethod
     def from_dict(cls, data: AbcMapping, *, source: str | None = None) -> BoneMap:
-        where = f" in {source}" if source else ""
-        if not isinstance(data, AbcMapping) or data.get("format") != FORMAT:
-            raise MappingError(f"not an orient2 bone map{where} (expected \"format\": \"{FORMAT}\")")
-        if data.get("version") != VERSION:
-            raise MappingError(f"unsupported bone-map version {data.get('version')!r}{where} (this reads {VERSION})")
+        where = check_header(data, FORMAT, VERSION, "bone map", source)
         bones = data.get("bones", {})
         if not isinstance(bones, AbcMapping) or not all(isinstance(v, str) for v in bones.values()):
             raise MappingError(f"\"bones\" must map roles to bone names{where}")
