@@ -1,7 +1,9 @@
-"""Shared test fixtures: where the shared data lives, and skipping loudly when it is absent."""
+"""Shared test fixtures: where the shared data lives, and skipping loudly when it is absent; the end of a bpy 4.x
+session that generated a Rigify rig (:func:`test_retarget_blender.end_bpy4_process`)."""
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import pytest
@@ -35,3 +37,19 @@ def bvh_clips() -> list[Path]:
 def broad_dir() -> Path:
     """The BROAD benchmark recordings in ``../shared/data/broad``."""
     return _need(SHARED / "data" / "broad")
+
+
+_EXIT_STATUS: list[int] = []
+
+
+def pytest_sessionfinish(session, exitstatus) -> None:
+    _EXIT_STATUS.append(int(exitstatus))
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_unconfigure(config) -> None:
+    """Last of all (the report written): a bpy 4.x process that generated a Rigify rig ends here, with the
+    session's status, as it would otherwise never exit (test_retarget_blender.end_bpy4_process says why)."""
+    matrix = sys.modules.get("test_retarget_blender")
+    if matrix is not None and _EXIT_STATUS:
+        matrix.end_bpy4_process(_EXIT_STATUS[-1])

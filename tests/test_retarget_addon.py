@@ -18,6 +18,7 @@ if os.name != "posix":
 from humanoids import MIXAMO, humanoid  # noqa: E402
 from test_addon_live import _run_timer  # noqa: E402
 from test_retarget import _a_pose  # noqa: E402
+from test_retarget_blender import generate_rigify, rigify  # noqa: E402
 
 import blender_addon  # noqa: E402
 from blender_addon import armature, character, live  # noqa: E402
@@ -125,15 +126,8 @@ def test_a_doubtful_bone_map_is_a_warning(scene):
 
 
 def test_rigify_rigs_auto_map(scene):
-    import addon_utils  # importable once bpy is
-
-    _skip_rigify_on_bpy4()
-
-    addon_utils.enable("rigify", default_set=True)
-    try:
+    with rigify():
         _auto_map_rigify(scene)
-    finally:  # bpy 4.5 does not exit while Rigify stays enabled
-        addon_utils.disable("rigify", default_set=True)
 
 
 def _auto_map_rigify(scene) -> None:
@@ -143,18 +137,8 @@ def _auto_map_rigify(scene) -> None:
     assert bpy.ops.orient2.auto_map() == {"FINISHED"}
     head = [row.bone for row in meta.orient2_mapping][2]
     assert head == "spine.006"
-    bpy.ops.pose.rigify_generate()
-    rig = next(o for o in bpy.data.objects if o.type == "ARMATURE" and o.name == "rig")
+    rig = generate_rigify(meta)
     scene.armature = rig
     assert bpy.ops.orient2.auto_map() == {"FINISHED"}
     bones = [row.bone for row in rig.orient2_mapping]
     assert bones[:3] == ["DEF-spine", "DEF-spine.003", "DEF-spine.006"] and all(b.startswith("DEF-") for b in bones)
-
-
-def _skip_rigify_on_bpy4() -> None:
-    """bpy 4.5's wheel does not exit after a Rigify generation (the tests pass, the process then hangs at
-    shutdown), so there the Rigify case runs only when asked (ORIENT2_RIGIFY_BPY4=1); bench/retarget.py measures it."""
-    import os
-
-    if bpy.app.version < (5, 0, 0) and not os.environ.get("ORIENT2_RIGIFY_BPY4"):
-        pytest.skip("Rigify on bpy 4.x: run with ORIENT2_RIGIFY_BPY4=1 (the process does not exit afterwards)")

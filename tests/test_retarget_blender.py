@@ -10,6 +10,9 @@ Biped names (clavicles on the neck) under a rotated, scaled parent."""
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
+
 import bpy
 import numpy as np
 import pytest
@@ -34,7 +37,7 @@ VRM = {"root": "Root", "hips": "J_Bip_C_Hips", "spine": "J_Bip_C_Spine", "spine1
        "toe": "J_Bip_{s}_ToeBase", "toe_end": "J_Bip_{s}_ToeEnd", "finger": "J_Bip_{s}_Index{k}",
        "thumb2": "J_Bip_{s}_Thumb2", "side": {"L": "L", "R": "R"}}
 SECONDS = 2.0
-LIVE_EVERY = 4  # live: pose every 4th frame (each a separate pose, as the live timer does)
+LIVE_EVERY = 1  # live: every frame posed in turn, the rig evaluated in between (as the timer and the redraws do)
 
 
 @pytest.fixture(scope="module")
@@ -81,17 +84,54 @@ def _mixamo_fbx(tmp_path) -> bpy.types.Object:
 
 
 def _rigify(_tmp_path) -> bpy.types.Object:
+    with rigify():
+        bpy.ops.object.armature_human_metarig_add()
+        return generate_rigify(bpy.context.active_object)
+
+
+@contextlib.contextmanager
+def rigify() -> Iterator[None]:
+    """Rigify enabled for the block only (a generated rig needs no add-on)."""
     import addon_utils  # importable once bpy is
 
-    _skip_rigify_on_bpy4()
     addon_utils.enable("rigify", default_set=True)
     try:
-        bpy.ops.object.armature_human_metarig_add()
-        meta = bpy.context.active_object
-        bpy.ops.pose.rigify_generate()
-        return next(o for o in bpy.data.objects if o.type == "ARMATURE" and o is not meta)
-    finally:  # the generated rig needs no add-on; bpy 4.5 does not exit while Rigify stays enabled
+        yield
+    finally:
         addon_utils.disable("rigify", default_set=True)
+
+
+def generate_rigify(metarig: bpy.types.Object) -> bpy.types.Object:
+    """The rig Rigify (enabled) generates from ``metarig``; on bpy 4.x the process then ends through
+    :func:`end_bpy4_process`."""
+    global RIGIFY_GENERATED
+    bpy.ops.pose.rigify_generate()
+    RIGIFY_GENERATED = True
+    return metarig.data.rigify_target_rig
+
+
+#: Whether this process generated a Rigify rig (on bpy 4.x it must then end through :func:`end_bpy4_process`).
+RIGIFY_GENERATED = False
+
+
+def end_bpy4_process(status: int) -> None:
+    """End a bpy 4.x process that generated a Rigify rig, with ``status``, once all its output is written.
+
+    Such a process never exits by itself. bpy 4.5 tears Blender down (``WM_exit``, which among other things stops
+    the audio device's delayed-close thread) only when the ``bpy`` module object is freed during the interpreter's
+    finalization; after a Rigify generation it is not (Rigify ``exec``s the rig's UI script in a namespace of its
+    own whose registered classes Blender keeps; driving the rig leaves another reference held in C), so the C++
+    static destructors run with that thread alive and the audio ``GlobalState``'s destructor waits forever on the
+    condition variable the thread sleeps on (gdb: ``pthread_cond_destroy`` in ``GlobalState::~GlobalState`` vs
+    ``delayed_close_thread_run``). bpy 5.0 exits. So: flush, then ``os._exit`` (Blender's own teardown would not
+    have run anyway); the tests' files are all closed by then."""
+    import os
+    import sys
+
+    if RIGIFY_GENERATED and bpy.app.version < (5, 0, 0):
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(status)
 
 
 def _built(skeleton: Skeleton, name: str, scale: float) -> bpy.types.Object:
@@ -176,12 +216,3 @@ def test_character_limb_directions_match_the_actor_live_and_baked(name, actor, t
         assert e.shape[1] >= 9
         assert e.mean() <= 2.0 and np.percentile(e, 95) <= 5.0, (mode, e.mean(), np.percentile(e, 95))
     assert not [w for w in result["warnings"] if "doubtful" in w or "swapped" in w]
-
-
-def _skip_rigify_on_bpy4() -> None:
-    """bpy 4.5's wheel does not exit after a Rigify generation (the tests pass, the process then hangs at
-    shutdown), so there the Rigify case runs only when asked (ORIENT2_RIGIFY_BPY4=1); bench/retarget.py measures it."""
-    import os
-
-    if bpy.app.version < (5, 0, 0) and not os.environ.get("ORIENT2_RIGIFY_BPY4"):
-        pytest.skip("Rigify on bpy 4.x: run with ORIENT2_RIGIFY_BPY4=1 (the process does not exit afterwards)")
