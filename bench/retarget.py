@@ -7,7 +7,7 @@ directions of 11 limb segments in a body frame from joint positions read back fr
 actor's. Baseline, same run: the naive copy of each role's local rotation onto the character's bone (no rest
 alignment, no chains), measured in the core on the character's skeleton.
 
-    PYTHONPATH=$PWD .venv/bin/python bench/retarget.py [--seconds 2]
+    PYTHONPATH=$PWD .venv/bin/python bench/retarget.py [--seconds 2] [--only rigify ...]
 """
 
 from __future__ import annotations
@@ -48,6 +48,7 @@ def naive_errors(ch, actor: Animation) -> np.ndarray:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=2.0, help="take length (default 2 s)")
+    ap.add_argument("--only", nargs="*", help="these characters only (default: all)")
     ap.add_argument("--clip", default=str(ROOT.parent / "shared" / "data" / "bvh" / "cmu_02_01.bvh"))
     args = ap.parse_args()
 
@@ -65,25 +66,36 @@ def main() -> int:
     print(f"bpy {bpy.app.version_string}; take: {args.seconds:g} s of {Path(args.clip).name}, baked at 30 fps "
           f"({actor.n_frames} frames); 11 limb segments; errors in degrees")
     head = (f"{'character':<12} {'bones':>5} {'live mean':>9} {'p95':>6} {'bake mean':>9} {'p95':>6} "
-            f"{'naive mean':>10} {'p95':>6} {'ratio':>6} {'live ms':>7}")
+            f"{'naive mean':>10} {'p95':>6} {'ratio':>6} {'live ms':>7} {'p99':>6} {'eval ms':>7}")
     print(head)
-    for name in matrix.CHARACTERS:
+    for name in args.only or matrix.CHARACTERS:
         t0 = time.perf_counter()
         out = matrix.errors_for(name, actor, stance, tmp)
         obj = next(o for o in bpy.data.objects if o.type == "ARMATURE" and o.name != "metarig")
         ch = character.Character(obj, actor.skeleton, source_stance=stance)
         ch.pose_frame(actor.rotations[0], actor.translations[0])  # first-call set-up out of the timing
-        t1 = time.perf_counter()
-        for f in range(0, actor.n_frames, 8):
+        layer = bpy.context.view_layer
+        live_ms, eval_ms = [], []
+        for f in range(0, actor.n_frames, 2):  # a frame's work, then Blender's evaluation (what a redraw does)
+            t1 = time.perf_counter()
             ch.pose_frame(actor.rotations[f], actor.translations[f])
-        live_ms = (time.perf_counter() - t1) / len(range(0, actor.n_frames, 8)) * 1e3
+            t2 = time.perf_counter()
+            layer.update()
+            live_ms.append((t2 - t1) * 1e3)
+            eval_ms.append((time.perf_counter() - t2) * 1e3)
         naive = naive_errors(ch, actor)
         live, baked = out["live"], out["bake"]
         print(f"{name:<12} {len(ch.skeleton):>5} {live.mean():>9.2f} {np.percentile(live, 95):>6.2f} "
               f"{baked.mean():>9.2f} {np.percentile(baked, 95):>6.2f} {naive.mean():>10.1f} "
-              f"{np.percentile(naive, 95):>6.1f} {naive.mean() / max(baked.mean(), 1e-9):>6.0f} {live_ms:>7.1f}"
+              f"{np.percentile(naive, 95):>6.1f} {naive.mean() / max(baked.mean(), 1e-9):>6.0f}"
+              f" {np.median(live_ms):>7.1f}"
+              f" {np.percentile(live_ms, 99):>6.1f} {np.median(eval_ms):>7.1f}"
               f"   ({time.perf_counter() - t0:.0f} s)", flush=True)
-    print("ratio: naive mean / bake mean; live ms: one pose_frame (retarget + write), main thread")
+    print("ratio: naive mean / bake mean; live ms: one pose_frame (retarget + write: our work on the main thread,"
+          " median and p99, every 2nd frame); eval ms: the depsgraph evaluation that pose then costs Blender"
+          " (view_layer.update, what a redraw does; median)")
+    sys.stdout.flush()
+    matrix.end_bpy4_process(0)  # bpy 4.x after a Rigify generation: would not exit (tests/test_retarget_blender.py)
     return 0
 
 

@@ -15,7 +15,8 @@ of its ``ORG-`` parent), which auto-maps like any humanoid; the pose is written 
 (``torso``, ``spine_fk*``, ``neck``, ``head``, ``shoulder.*``, ``upper_arm_fk.*`` ... ``toe_fk.*``), with the arm
 and leg switches (``IK_FK`` on ``upper_arm_parent.*`` / ``thigh_parent.*``) set to FK. Each control takes the
 rotation change that brings its deform bone to the retargeted pose, level by level of the control hierarchy, with
-a depsgraph update in between (:class:`RigifyWriter`). IK controls are left alone (docs/retarget.md says how to
+a depsgraph update in between when baking; live, the level-by-level turns are predicted without one
+(:class:`RigifyWriter`). IK controls are left alone (docs/retarget.md says how to
 bake to IK afterwards).
 """
 
@@ -150,8 +151,17 @@ class RigifyWriter:
     """Poses a Rigify generated rig's FK controls so its deform bones take the retargeted pose (module docstring).
 
     Armature-space rotations: the deform bone ``d`` should have ``P_d = Z ⊗ W_d ⊗ Z* ⊗ B_d`` (``W_d`` the core
-    world rotation, ``B_d`` its rest); each pass turns each control by ``P_d ⊗ (current P_d)*`` about its head,
-    parents' levels first, and moves ``torso`` by the pelvis position error."""
+    world rotation, ``B_d`` its rest); each control is turned by ``P_d ⊗ (current P_d)*`` about its head, parents'
+    levels first, and ``torso`` is placed at the pelvis.
+
+    Two ways to know "current P_d" below a control just turned. **Settled** (baking: ``settle = True``): a
+    depsgraph update after each level, exact through all of Rigify's constraints, ``passes`` times — a few
+    hundred ms a frame on a 700-bone rig. **Predicted** (live, the default): no depsgraph update at all; the pose
+    Blender last evaluated (on the previous redraw) is read once, and each control's turn is carried down to the
+    deform bones below it as the rigid motion it is (a deform bone moves with the controls of its deform-tree
+    ancestors), each control's local channels computed against its parent's predicted pose. What the prediction
+    misses (Rigify's non-rigid links: spine pivots, stretch-to tweaks) the next frame corrects, as it starts from
+    the evaluated result; Blender evaluates the rig once per redraw, as for any pose change."""
 
     def __init__(self, obj: bpy.types.Object, skeleton: Skeleton) -> None:
         self.obj, self.skeleton = obj, skeleton
@@ -169,8 +179,8 @@ class RigifyWriter:
         for p in pairs:
             levels.setdefault(depth[p[2]], []).append(p)
         self.levels = [levels[k] for k in sorted(levels)]
-        self.rest = {d: quat.from_matrix(np.array(obj.data.bones[d].matrix_local, np.float64)[:3, :3])
-                     for _, d, _ in pairs}
+        bones = obj.data.bones
+        self.rest = {d: quat.from_matrix(np.array(bones[d].matrix_local, np.float64)[:3, :3]) for _, d, _ in pairs}
         self.scale = rig_scale(obj)
         for side in ("L", "R"):
             for name in _RIGIFY_SWITCHES:
@@ -182,40 +192,110 @@ class RigifyWriter:
             if pb.rotation_mode != "QUATERNION":
                 pb.rotation_mode = "QUATERNION"
         self.controls = [c for _, _, c in pairs]
-        #: Solver passes per pose: live uses one (it starts from the previous frame's controls, so it keeps
-        #: converging frame after frame), baking :data:`_SOLVER_PASSES`.
+        #: Solver passes per pose when settled: baking uses :data:`_SOLVER_PASSES`.
         self.passes = 1
+        self.settle = False
+        # the deform tree's controlled ancestor of each controlled deform bone (whose turn it rides on)
+        controlled = {j for j, _, _ in pairs}
+        self._rides_on: dict[str, str | None] = {}
+        for j, d, _ in pairs:
+            a = int(skeleton.parents[j])
+            while a >= 0 and a not in controlled:
+                a = int(skeleton.parents[a])
+            self._rides_on[d] = skeleton.names[a] if a >= 0 else None
+        self._rest_c = {c: np.array(bones[c].matrix_local, np.float64) for _, _, c in pairs}
+        self._rest_d = {d: np.array(bones[d].matrix_local, np.float64) for _, d, _ in pairs}
+        #: the torso control's rest relative to the pelvis deform bone's (kept when it is placed at the pelvis)
+        self._torso = {c: self._rest_c[c] @ np.linalg.inv(self._rest_d[d]) for _, d, c in pairs if c == "torso"}
+        self._torso_m = _matrix(self._torso["torso"]) if self._torso else None
+        # forward kinematics by depth: one vectorised step per level of the deform tree
+        parents = skeleton.parents
+        depth_of = np.zeros(len(skeleton), int)
+        for j, p in enumerate(parents):
+            depth_of[j] = 0 if p < 0 else depth_of[p] + 1
+        self._fk_levels = [(np.flatnonzero(depth_of == k), parents[depth_of == k])
+                           for k in range(1, depth_of.max() + 1)]
+        self._roots = np.flatnonzero(parents < 0)
+
+    def _targets(self, local: NDArray[np.float64], translation: NDArray[np.float64]
+                 ) -> tuple[dict[str, NDArray[np.float64]], dict[str, NDArray[np.float64]]]:
+        world = np.empty_like(local)
+        pos = np.zeros((len(local), 3))
+        world[self._roots], pos[self._roots] = local[self._roots], translation[self._roots]
+        for idx, par in self._fk_levels:
+            pos[idx] = pos[par] + quat.rotate(world[par], translation[idx])
+            world[idx] = quat.multiply(world[par], local[idx])
+        joints = [j for level in self.levels for j, _, _ in level]
+        names = [d for level in self.levels for _, d, _ in level]
+        zup = frames.ZUP_FROM_YUP
+        rest = np.array([self.rest[d] for d in names])
+        want = quat.multiply(quat.multiply(quat.multiply(zup, world[joints]), quat.conjugate(zup)), rest)
+        want_pos = frames.convert_vectors(zup, pos[joints]) * self.scale
+        return dict(zip(names, want, strict=True)), dict(zip(names, want_pos, strict=True))
+
+    def _control_matrix(self, c: str, d: str, have_d: NDArray[np.float64], m: NDArray[np.float64],
+                        want: NDArray[np.float64], want_pos: NDArray[np.float64]) -> NDArray[np.float64]:
+        """The control's new armature-space matrix, from its deform bone's pose ``have_d`` and its own ``m``."""
+        if c == "torso":  # the master control: placed absolutely (its rest offset to the pelvis kept)
+            target = np.eye(4)
+            target[:3, :3] = quat.to_matrix(want)
+            target[:3, 3] = want_pos
+            return target @ self._torso[c]
+        err = quat.multiply(want, quat.conjugate(quat.from_matrix(have_d[:3, :3])))
+        out = m.copy()
+        out[:3, :3] = quat.to_matrix(quat.multiply(err, quat.from_matrix(m[:3, :3])))
+        return out
 
     def write(self, local: NDArray[np.float64], translation: NDArray[np.float64]) -> None:
-        sk = self.skeleton
-        world = np.empty_like(local)
-        pos = np.zeros((len(sk), 3))
-        for j, p in enumerate(sk.parents):
-            world[j] = local[j] if p < 0 else quat.multiply(world[p], local[j])
-            pos[j] = translation[j] if p < 0 else pos[p] + quat.rotate(world[p], translation[j])
-        zup = frames.ZUP_FROM_YUP
-        want = {d: quat.multiply(quat.multiply(quat.multiply(zup, world[j]), quat.conjugate(zup)), self.rest[d])
-                for level in self.levels for j, d, _ in level}
-        want_pos = {d: frames.convert_vectors(zup, pos[j]) * self.scale for level in self.levels for j, d, _ in level}
+        want, want_pos = self._targets(local, translation)
+        if self.settle:
+            self._write_settled(want, want_pos)
+        else:
+            self._write_predicted(want, want_pos)
+
+    def _write_settled(self, want: dict, want_pos: dict) -> None:
         pose = self.obj.pose.bones
         layer = bpy.context.view_layer
         for _ in range(self.passes):
             for level in self.levels:
                 for _, d, c in level:
-                    have = np.array(pose[d].matrix, np.float64)
-                    err = quat.multiply(want[d], quat.conjugate(quat.from_matrix(have[:3, :3])))
-                    m = np.array(pose[c].matrix, np.float64)
-                    if c == "torso":  # the master control: placed absolutely (its rest offset to the pelvis kept)
-                        rest_c = np.array(self.obj.data.bones[c].matrix_local, np.float64)
-                        rest_d = np.array(self.obj.data.bones[d].matrix_local, np.float64)
-                        target = np.eye(4)
-                        target[:3, :3] = quat.to_matrix(want[d])
-                        target[:3, 3] = want_pos[d]
-                        m = target @ np.linalg.inv(rest_d) @ rest_c
-                    else:
-                        m[:3, :3] = quat.to_matrix(quat.multiply(err, quat.from_matrix(m[:3, :3])))
+                    m = self._control_matrix(c, d, np.array(pose[d].matrix, np.float64),
+                                             np.array(pose[c].matrix, np.float64), want[d], want_pos[d])
                     pose[c].matrix = _matrix(m)
                 layer.update()
+
+    def _write_predicted(self, want: dict, want_pos: dict) -> None:
+        from mathutils import Matrix, Vector  # mathutils' 4x4 products: a few hundred ns each, numpy's a few µs
+
+        pose = self.obj.pose.bones
+        moved: dict[str, Matrix] = {}  # deform bone -> the rigid motion its subtree took this frame
+        eye = Matrix.Identity(4)
+        names = list(want)
+        rotation = dict(zip(names, quat.to_matrix(np.array([want[d] for d in names])).tolist(), strict=True))
+        for level in self.levels:
+            for _, d, c in level:
+                # the motion d's subtree took already: its own (a second control on it: torso, then spine_fk)
+                # or its controlled ancestor's
+                ride = moved.get(d) or moved.get(self._rides_on[d]) or eye
+                pb = pose[c]
+                m = ride @ pb.matrix
+                w = Matrix(rotation[d])
+                if c == "torso":  # the master control: placed absolutely (its rest offset to the pelvis kept)
+                    new = Matrix.LocRotScale(Vector(want_pos[d].tolist()), w, None) @ self._torso_m
+                else:
+                    have = (ride @ pose[d].matrix).to_3x3().normalized()  # (Rigify's stretch-to scales it)
+                    rot = w @ have.transposed() @ m.to_3x3()
+                    new = rot.to_4x4()
+                    new.translation = m.translation
+                moved[d] = new @ m.inverted_safe() @ ride
+                parent = pb.parent
+                if parent is None:
+                    pb.matrix_basis = pb.bone.matrix_local.inverted_safe() @ new
+                else:
+                    pb.matrix_basis = pb.bone.convert_local_to_pose(
+                        new, pb.bone.matrix_local, parent_matrix=ride @ parent.matrix,
+                        parent_matrix_local=parent.bone.matrix_local, invert=True)
+        self.obj.update_tag()
 
     def key(self, frame: float) -> None:
         pose = self.obj.pose.bones
@@ -275,13 +355,13 @@ class Character:
                                          push_to_nla=push_to_nla)
         adt = self.obj.animation_data or self.obj.animation_data_create()
         adt.action = bpy.data.actions.new(name)
-        self.writer.passes = _SOLVER_PASSES
+        self.writer.passes, self.writer.settle = _SOLVER_PASSES, True
         try:
             for i in range(out.n_frames):
                 self.writer.write(out.rotations[i], out.translations[i])
                 self.writer.key(frame_start + i * frame_step)
         finally:
-            self.writer.passes = 1
+            self.writer.passes, self.writer.settle = 1, False
         return adt.action
 
 
