@@ -14,7 +14,9 @@ Stop, Disconnect — with ``--load`` CPU-bound processes beside it (default 2: a
 main loop is played by calling the add-on's timer callback (``live._tick``) at the interval it asks for. Reported:
 each operator's main-thread block, the timer callback's p50 / p99 / max duration and their ratio to a 60 Hz frame
 period (16.7 ms), frames received vs recorded. Baseline in the same run: the time from Connect until streaming,
-which is what Connect blocked before it moved to a worker thread. Goals: callback p99 ≤ 4 ms, max ≤ 16 ms,
+which is what Connect blocked before it moved to a worker thread. Also the garbage collector's collections and
+longest pause in the recording minute (its own callbacks), and each callback's own CPU time beside its wall time
+(a slow callback that used little CPU was preempted, not busy). Goals: callback p99 ≤ 4 ms, max ≤ 16 ms,
 Connect ≤ 50 ms.
 
     .venv/bin/python bench/blender_live.py [--frames 2000] [--stall-s 60] [--load 2] [--json]
@@ -23,6 +25,7 @@ Connect ≤ 50 ms.
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import os
 import signal
@@ -130,6 +133,20 @@ def _timed(fn) -> tuple[object, float]:
     return out, (time.perf_counter() - t0) * 1e3
 
 
+class _GcPauses:
+    """The garbage collector's pauses (ms, generation), from its own callbacks."""
+
+    def __init__(self) -> None:
+        self.pauses: list[tuple[float, int]] = []
+        self._t0 = 0.0
+
+    def __call__(self, phase: str, info: dict) -> None:
+        if phase == "start":
+            self._t0 = time.perf_counter()
+        else:
+            self.pauses.append(((time.perf_counter() - self._t0) * 1e3, int(info["generation"])))
+
+
 def _drive(until, timeout_s: float, ticks: list[tuple[float, float, int]]) -> None:
     """Play Blender's main loop: call the timer at the interval it asks for, timing each call (wall and the main
     thread's own CPU time, ms, and the frames it handled)."""
@@ -183,7 +200,12 @@ def _session(seconds: float, load: int, tmp: Path) -> dict:
     ticks.clear()  # the figure: the recording minute
     frames0 = session.counters.frames_in
     end = time.monotonic() + seconds
-    _drive(lambda: time.monotonic() >= end, seconds + 10, ticks)
+    gc_pauses = _GcPauses()
+    gc.callbacks.append(gc_pauses)
+    try:
+        _drive(lambda: time.monotonic() >= end, seconds + 10, ticks)
+    finally:
+        gc.callbacks.remove(gc_pauses)
     frames_in = session.counters.frames_in - frames0
     _, stop_ms = _timed(bpy.ops.orient2.record)
     _, disconnect_ms = _timed(bpy.ops.orient2.disconnect)
@@ -205,6 +227,9 @@ def _session(seconds: float, load: int, tmp: Path) -> dict:
         "worst_tick_cpu_ms": round(float(cpu[worst]), 3), "worst_tick_frames": int(n[worst]),
         "ticks_over_4ms": int((t > 4).sum()), "ticks_over_16ms": int((t > 16).sum()),
         "frames_received": int(frames_in), "frames_recorded": int(take.n_frames),
+        "gc_collections": [sum(1 for _, g in gc_pauses.pauses if g == k) for k in range(3)],
+        "gc_pause_max_ms": round(max((ms for ms, _ in gc_pauses.pauses), default=0.0), 3),
+        "gc_full_pause_max_ms": round(max((ms for ms, g in gc_pauses.pauses if g == 2), default=0.0), 3),
     }
 
 
@@ -249,6 +274,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  main thread's own CPU per callback: p99 {s['tick_cpu_p99_ms']:.3f} ms, max {s['tick_cpu_max_ms']:.3f} "
           f"ms; the slowest callback (wall) used {s['worst_tick_cpu_ms']:.3f} ms CPU for {s['worst_tick_frames']} "
           f"frames; callbacks over 4 ms {s['ticks_over_4ms']}, over 16 ms {s['ticks_over_16ms']}")
+    print(f"  garbage collections (gen 0/1/2) {'/'.join(map(str, s['gc_collections']))}, longest pause "
+          f"{s['gc_pause_max_ms']:.3f} ms (full: {s['gc_full_pause_max_ms']:.3f} ms)")
     ok = s["tick_p99_ms"] <= 4 and s["tick_max_ms"] <= 16 and s["connect_block_ms"] <= 50
     print(f"  {s['ticks']} callbacks; frames received {s['frames_received']}, in the take {s['frames_recorded']}; "
           f"goal (p99 ≤ 4 ms, max ≤ 16 ms, Connect ≤ 50 ms): {'met' if ok else 'NOT met'}")
