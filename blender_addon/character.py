@@ -22,6 +22,8 @@ bake to IK afterwards).
 
 from __future__ import annotations
 
+import itertools
+
 import bpy
 import numpy as np
 from numpy.typing import NDArray
@@ -208,33 +210,46 @@ class RigifyWriter:
         #: the torso control's rest relative to the pelvis deform bone's (kept when it is placed at the pelvis)
         self._torso = {c: self._rest_c[c] @ np.linalg.inv(self._rest_d[d]) for _, d, c in pairs if c == "torso"}
         self._torso_m = _matrix(self._torso["torso"]) if self._torso else None
-        # forward kinematics by depth: one vectorised step per level of the deform tree
+        # forward kinematics by depth, one vectorised step per level, over the controlled deform bones' ancestors
+        # only (not Rigify's face and fingers); positions along the torso's chain only (what places it)
         parents = skeleton.parents
-        depth_of = np.zeros(len(skeleton), int)
-        for j, p in enumerate(parents):
-            depth_of[j] = 0 if p < 0 else depth_of[p] + 1
-        self._fk_levels = [(np.flatnonzero(depth_of == k), parents[depth_of == k])
-                           for k in range(1, depth_of.max() + 1)]
-        self._roots = np.flatnonzero(parents < 0)
+
+        def chain(j: int) -> list[int]:
+            out = []
+            while j >= 0:
+                out.append(j)
+                j = int(parents[j])
+            return out
+
+        needed = sorted({a for j in controlled for a in chain(j)})
+        depth_of = {j: len(chain(j)) - 1 for j in needed}
+        self._fk_levels = [(np.array([j for j in needed if depth_of[j] == k]),
+                            np.array([parents[j] for j in needed if depth_of[j] == k]))
+                           for k in range(1, max(depth_of.values()) + 1)]
+        self._roots = np.array([j for j in needed if depth_of[j] == 0])
+        self._torso_chain = [chain(j)[::-1] for j, _, c in pairs if c == "torso"]
 
     def _targets(self, local: NDArray[np.float64], translation: NDArray[np.float64]
                  ) -> tuple[dict[str, NDArray[np.float64]], dict[str, NDArray[np.float64]]]:
         world = np.empty_like(local)
-        pos = np.zeros((len(local), 3))
-        world[self._roots], pos[self._roots] = local[self._roots], translation[self._roots]
+        world[self._roots] = local[self._roots]
         for idx, par in self._fk_levels:
-            pos[idx] = pos[par] + quat.rotate(world[par], translation[idx])
             world[idx] = quat.multiply(world[par], local[idx])
         joints = [j for level in self.levels for j, _, _ in level]
         names = [d for level in self.levels for _, d, _ in level]
         zup = frames.ZUP_FROM_YUP
         rest = np.array([self.rest[d] for d in names])
         want = quat.multiply(quat.multiply(quat.multiply(zup, world[joints]), quat.conjugate(zup)), rest)
-        want_pos = frames.convert_vectors(zup, pos[joints]) * self.scale
-        return dict(zip(names, want, strict=True)), dict(zip(names, want_pos, strict=True))
+        want_pos = {}
+        for torso_chain in self._torso_chain:
+            pos = translation[torso_chain[0]]
+            for a, b in itertools.pairwise(torso_chain):
+                pos = pos + quat.rotate(world[a], translation[b])
+            want_pos[self.skeleton.names[torso_chain[-1]]] = frames.convert_vectors(zup, pos) * self.scale
+        return dict(zip(names, want, strict=True)), want_pos
 
     def _control_matrix(self, c: str, d: str, have_d: NDArray[np.float64], m: NDArray[np.float64],
-                        want: NDArray[np.float64], want_pos: NDArray[np.float64]) -> NDArray[np.float64]:
+                        want: NDArray[np.float64], want_pos: NDArray[np.float64] | None) -> NDArray[np.float64]:
         """The control's new armature-space matrix, from its deform bone's pose ``have_d`` and its own ``m``."""
         if c == "torso":  # the master control: placed absolutely (its rest offset to the pelvis kept)
             target = np.eye(4)
@@ -260,7 +275,7 @@ class RigifyWriter:
             for level in self.levels:
                 for _, d, c in level:
                     m = self._control_matrix(c, d, np.array(pose[d].matrix, np.float64),
-                                             np.array(pose[c].matrix, np.float64), want[d], want_pos[d])
+                                             np.array(pose[c].matrix, np.float64), want[d], want_pos.get(d))
                     pose[c].matrix = _matrix(m)
                 layer.update()
 
