@@ -19,7 +19,7 @@ longest pause in the recording minute (its own callbacks), and each callback's o
 (a slow callback that used little CPU was preempted, not busy). Goals: callback p99 ≤ 4 ms, max ≤ 16 ms,
 Connect ≤ 50 ms.
 
-    .venv/bin/python bench/blender_live.py [--frames 2000] [--stall-s 60] [--load 2] [--json]
+    .venv/bin/python bench/blender_live.py [--frames 2000] [--stall-s 60] [--load 2] [--no-gc-freeze] [--json]
 """
 
 from __future__ import annotations
@@ -147,21 +147,24 @@ class _GcPauses:
             self.pauses.append(((time.perf_counter() - self._t0) * 1e3, int(info["generation"])))
 
 
-def _drive(until, timeout_s: float, ticks: list[tuple[float, float, int]]) -> None:
+def _drive(until, timeout_s: float, ticks: list[tuple[float, float, int, float]]) -> None:
     """Play Blender's main loop: call the timer at the interval it asks for, timing each call (wall and the main
     thread's own CPU time, ms, and the frames it handled)."""
     end = time.monotonic() + timeout_s
     session = live.current()
+    due = None
     while not until():
         if time.monotonic() > end:
             raise SystemExit("timed out driving the live session")
         n0 = session.counters.frames_in
         c0, t0 = time.thread_time(), time.perf_counter()
+        late = 0.0 if due is None else (t0 - due) * 1e3
         interval = live._tick()
-        ticks.append(((time.perf_counter() - t0) * 1e3, (time.thread_time() - c0) * 1e3,
-                      session.counters.frames_in - n0))
+        t1 = time.perf_counter()
+        ticks.append(((t1 - t0) * 1e3, (time.thread_time() - c0) * 1e3, session.counters.frames_in - n0, late))
         if interval is None:
             raise SystemExit(f"the live session ended: {live.current() and live.current().error}")
+        due = t1 + interval
         time.sleep(interval)
 
 
@@ -186,14 +189,14 @@ def _session(seconds: float, load: int, tmp: Path) -> dict:
     bpy.ops.orient2.import_bvh(filepath=str(CLIP), scale=0.01, with_motion=False)
     bpy.ops.orient2.auto_map()
     settings.source, settings.sim_devices, settings.sim_clip, settings.take_dir = "SIMULATOR", 15, str(CLIP), str(tmp)
-    ticks: list[tuple[float, float, int]] = []
+    ticks: list[tuple[float, float, int, float]] = []
     t_connect = time.perf_counter()
     _, connect_ms = _timed(bpy.ops.orient2.connect)
     session = live.current()
     _drive(lambda: session.status != "connecting", 120.0, ticks)
     until_streaming_ms = (time.perf_counter() - t_connect) * 1e3
     _, calibrate_ms = _timed(lambda: bpy.ops.orient2.calibrate(countdown_s=0.2, window_s=1.0))
-    calibrating: list[tuple[float, float, int]] = []
+    calibrating: list[tuple[float, float, int, float]] = []
     _drive(lambda: session.calibration is not None, 10.0, calibrating)  # its last callback calibrates
     _, record_ms = _timed(bpy.ops.orient2.record)
     take_path = session.take_path
@@ -211,7 +214,7 @@ def _session(seconds: float, load: int, tmp: Path) -> dict:
     _, disconnect_ms = _timed(bpy.ops.orient2.disconnect)
     session.wait_closed()
     take = read_take(take_path)
-    t, cpu, n = np.array(ticks).T
+    t, cpu, n, late = np.array(ticks).T
     worst = int(np.argmax(t))
     return {
         "blender": bpy.app.version_string, "devices": len(session.devices), "seconds": seconds, "load": load,
@@ -227,6 +230,7 @@ def _session(seconds: float, load: int, tmp: Path) -> dict:
         "worst_tick_cpu_ms": round(float(cpu[worst]), 3), "worst_tick_frames": int(n[worst]),
         "ticks_over_4ms": int((t > 4).sum()), "ticks_over_16ms": int((t > 16).sum()),
         "frames_received": int(frames_in), "frames_recorded": int(take.n_frames),
+        "late_p99_ms": round(float(np.percentile(late, 99)), 3), "late_max_ms": round(float(late.max()), 3),
         "gc_collections": [sum(1 for _, g in gc_pauses.pauses if g == k) for k in range(3)],
         "gc_pause_max_ms": round(max((ms for ms, _ in gc_pauses.pauses), default=0.0), 3),
         "gc_full_pause_max_ms": round(max((ms for ms, g in gc_pauses.pauses if g == 2), default=0.0), 3),
@@ -239,9 +243,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--stall-s", type=float, default=60.0, help="seconds of recording for the stall figure "
                         "(0: skip it)")
     parser.add_argument("--load", type=int, default=2, help="CPU-bound processes run beside the stall figure")
+    parser.add_argument("--no-gc-freeze", action="store_true", help="baseline: the session without gc.freeze")
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     args = parser.parse_args(argv)
 
+    live.GC_FREEZE = not args.no_gc_freeze
     result = apply_bench(args.frames)
     stall = stall_bench(args.stall_s, args.load) if args.stall_s > 0 else None
     if args.json:
@@ -274,6 +280,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  main thread's own CPU per callback: p99 {s['tick_cpu_p99_ms']:.3f} ms, max {s['tick_cpu_max_ms']:.3f} "
           f"ms; the slowest callback (wall) used {s['worst_tick_cpu_ms']:.3f} ms CPU for {s['worst_tick_frames']} "
           f"frames; callbacks over 4 ms {s['ticks_over_4ms']}, over 16 ms {s['ticks_over_16ms']}")
+    print(f"  callback late (after the interval it asked for): p99 {s['late_p99_ms']:.3f} ms, max "
+          f"{s['late_max_ms']:.3f} ms (the main thread kept from running: GIL or CPU)")
     print(f"  garbage collections (gen 0/1/2) {'/'.join(map(str, s['gc_collections']))}, longest pause "
           f"{s['gc_pause_max_ms']:.3f} ms (full: {s['gc_full_pause_max_ms']:.3f} ms)")
     ok = s["tick_p99_ms"] <= 4 and s["tick_max_ms"] <= 16 and s["connect_block_ms"] <= 50

@@ -10,7 +10,10 @@ keeps what touches ``bpy`` or must not run on Blender's main thread:
   on its own thread) and stops the link and the simulator on a worker thread.
 - The ``bpy.app.timers`` callback drains the network's queue without blocking, feeds every frame to the engine
   and writes the newest posed frame to the rig in one ``foreach_set`` (:class:`RigPoser`). Journal writes and
-  fsyncs happen on the engine's writer thread, never here.
+  fsyncs happen on the engine's writer thread, never here. While a session is open, the objects that existed
+  when it opened (Blender's, every add-on's) are kept out of the garbage collector's scans (``gc.freeze``): a full
+  collection, on whichever thread it falls, holds the GIL and so the main thread for as long as it scans, and
+  would otherwise scan the whole process; it then scans only what was made since.
 - **Takes are never lost**: a take is listed in the scene's take list when it starts, so whatever ends it (Stop,
   link loss, reconnecting, a write error, loading another file, quitting: each recorded as the take's end
   reason) it is listed and saved with the .blend; the default folder (:func:`default_take_dir`) is persistent.
@@ -22,6 +25,7 @@ from __future__ import annotations
 
 import atexit
 import contextlib
+import gc
 import json
 import os
 import queue
@@ -180,6 +184,10 @@ class _Connection:
     net: CaptureSource
     devices: list[DeviceInfo]
     statuses: dict[int, DeviceStatus]
+
+
+#: Whether an open session keeps the objects older than it out of the garbage collector's scans (module docstring).
+GC_FREEZE = True
 
 
 class LiveSession:
@@ -596,6 +604,8 @@ def _open(session: LiveSession) -> LiveSession:
     global _session
     shutdown(EndReason.RECONNECT)
     _session = session
+    if GC_FREEZE:
+        gc.freeze()  # (module docstring) undone by shutdown
     bpy.app.timers.register(_tick, first_interval=TIMER_INTERVAL_S)
     return session
 
@@ -615,6 +625,8 @@ def shutdown(reason: EndReason = EndReason.STOP) -> None:
     session, _session = _session, None
     if session is not None:
         session.close(reason)
+        if GC_FREEZE:
+            gc.unfreeze()
 
 
 @atexit.register
