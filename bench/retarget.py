@@ -2,7 +2,7 @@
 
 For each character of the acceptance matrix (tests/test_retarget_blender.py: BVH-imported, Mixamo through FBX,
 Rigify generated, UE5 A-pose, VRM A-pose, Biped under a parent) one simulated take is baked on the actor skeleton,
-then driven onto the character live (every 4th frame posed alone) and baked to an Action, on real bpy; the
+then driven onto the character live (every frame in turn, evaluated in between) and baked to an Action, on real bpy; the
 directions of 11 limb segments in a body frame from joint positions read back from Blender are compared with the
 actor's. Baseline, same run: the naive copy of each role's local rotation onto the character's bone (no rest
 alignment, no chains), measured in the core on the character's skeleton.
