@@ -276,7 +276,10 @@ def _trunk_ends(skeleton: Skeleton, mapping: Mapping) -> frozenset[int]:
 
 def _power(q: Array, t: Array) -> Array:
     """``q^t`` (..., E, 4) for unit quaternions (..., E, 4) and exponents (E,): the rotation by ``t`` times the
-    angle about the same axis (shorter arc)."""
+    angle about the same axis (shorter arc). One frame's few rows go through :func:`_power_rows` (plain floats beat
+    numpy's per-call overhead there), a batch through numpy."""
+    if q.ndim == 2:
+        return np.array(_power_rows(q.tolist(), t.tolist()))
     w = np.abs(q[..., :1])
     v = q[..., 1:] * np.sign(q[..., :1] + (q[..., :1] == 0))
     n = np.sqrt(np.sum(v * v, axis=-1, keepdims=True))
@@ -286,6 +289,19 @@ def _power(q: Array, t: Array) -> Array:
     out = np.empty_like(q)
     out[..., :1] = np.cos(th)
     out[..., 1:] = v * scale
+    return out
+
+
+def _power_rows(q: list[list[float]], t: list[float]) -> list[tuple[float, float, float, float]]:
+    """:func:`_power` of rows of plain floats."""
+    out = []
+    for (w, x, y, z), e in zip(q, t, strict=True):
+        if w < 0:  # the shorter arc
+            w, x, y, z = -w, -x, -y, -z
+        n = math.sqrt(x * x + y * y + z * z)
+        th = e * math.atan2(n, w)
+        scale = math.sin(th) / n if n > 1e-12 else e  # no axis to speak of: the first-order limit
+        out.append((math.cos(th), x * scale, y * scale, z * scale))
     return out
 
 
@@ -322,6 +338,31 @@ class _Plan:
         self.between = _left_matrices(quat.conjugate(between))
         self.unheard = np.array([j for k, j in enumerate(joints) if not heard[k]], np.int64)
         self._bend_chains(skeleton, stance, device_of, bend_ends, bend)
+        self._bilinear: _Bilinear | None = None
+
+    def bilinear(self, to_segment: Array, stance: Array) -> _Bilinear:
+        """The plan folded with the devices' segment matrices ``to_segment`` (D + 1, 4, 4) into one bilinear map
+        (built once, then cached): a heard joint's local rotation ``B ⊗ W_anchor* ⊗ W`` with ``W = T Q`` is
+        bilinear in the anchor's and the joint's device quaternions, and so is each bending chain's deviation
+        ``X ⊗ Xs*`` (rows after the joints', in ``bend_joints`` order); the other joints' ``stance`` rotations
+        are the constant term, through the identity row ``D`` of the quaternions (``1 · 1``)."""
+        if self._bilinear is None:
+            n_joints, n_dev = len(stance), len(to_segment) - 1
+            basis = _left_matrices(quat.conjugate(np.eye(4)))  # L(conj(w)) = Σ_k w_k basis[k]
+            rel = np.einsum("kib,rkm,rbn->rimn", basis, to_segment[self.anchors], to_segment[self.devices])
+            tensor = np.zeros((n_joints + self.bend_column.size, 4, 4, 4))
+            tensor[np.arange(n_joints), :, 0, 0] = stance
+            tensor[self.joints] = np.einsum("rai,rimn->ramn", self.between, rel)
+            tensor[n_joints:] = np.einsum("rai,rimn->ramn", self.bend_dev, rel[self.bend_column])
+            left = np.full(len(tensor), n_dev)
+            right = np.full(len(tensor), n_dev)
+            left[self.joints], right[self.joints] = self.anchors, self.devices
+            left[n_joints:], right[n_joints:] = self.anchors[self.bend_column], self.devices[self.bend_column]
+            held = np.zeros(n_joints, bool)
+            held[self.unheard] = True
+            self._bilinear = _Bilinear(tensor.reshape(-1, 4, 16), (left[:, None] * 4 + np.arange(4).repeat(4)).ravel(),
+                                       (right[:, None] * 4 + np.tile(np.arange(4), 4)).ravel(), n_joints, held)
+        return self._bilinear
 
     def _bend_chains(self, skeleton: Skeleton, stance: Array,
                      device_of: dict[int, int], bend_ends: frozenset[int], bend: str) -> None:
@@ -370,6 +411,20 @@ class _Plan:
         self.bend_weights = np.array([r[2] for r in rows])
         self.bend_dev = np.array([r[3] for r in rows]).reshape(-1, 4, 4)
         self.bend_out = np.array([r[4] for r in rows]).reshape(-1, 4, 4)
+
+
+@dataclass(frozen=True)
+class _Bilinear:
+    """A plan's posing as one bilinear map of the device quaternions ``q`` (D + 1, 4), flattened (``f``): row
+    ``r`` of the output is ``tensor[r] @ (f[left[r]] * f[right[r]])`` (``left``/``right``: (R, 16) flat indices,
+    here raveled), the first ``n_joints`` rows the joints' local rotations, the rest the bending chains'
+    deviations; ``held`` (J,) the flags of a frame with nothing missing (the joints never heard)."""
+
+    tensor: Array
+    left: NDArray[np.int64]
+    right: NDArray[np.int64]
+    n_joints: int
+    held: NDArray[np.bool_]
 
 
 def _conj_left_table() -> tuple[NDArray[np.int64], Array]:
@@ -428,22 +483,18 @@ class Poser:
     def _locals(self, q: Array, missing: NDArray[np.bool_], plan: _Plan) -> tuple[Array, NDArray[np.bool_]]:
         """Local rotations (..., J, 4) and held flags (..., J) from filled unit quaternions (..., D + 1, 4) whose
         last row is the identity (the world rotation above the topmost mapped joints)."""
-        world = np.einsum("dab,...db->...da", self._to_segment, q)
-        anchor = world[..., plan.anchors, :]
-        # conj(W_anchor) ⊗ W as a matrix product: the left-multiplication matrix of a conjugate is a signed
-        # permutation of its components (far cheaper than quat.multiply on a few rows)
-        relative = np.einsum("...jib,...jb->...ji", anchor[..., _CONJ_LEFT_INDEX] * _CONJ_LEFT_SIGN,
-                             world[..., plan.devices, :])
-        local = np.empty((*q.shape[:-2], *self._stance.shape))
-        local[...] = self._stance  # unmapped (and never-heard) joints keep their stance rotation
-        local[..., plan.joints, :] = np.einsum("jab,...jb->...ja", plan.between, relative)
+        fast = plan.bilinear(self._to_segment, self._stance)
+        flat = q.reshape(*q.shape[:-2], -1)
+        products = flat[..., fast.left] * flat[..., fast.right]  # every q_left,m q_right,n the map needs
+        out = np.matmul(fast.tensor, products.reshape(*q.shape[:-2], -1, 16, 1))[..., 0]
+        local = np.ascontiguousarray(out[..., :fast.n_joints, :])  # unmapped joints: their stance rotation
         if plan.bend_joints.size:  # the trunk bends along its untracked joints (_Plan._bend_chains)
-            dev = np.matmul(plan.bend_dev, relative[..., plan.bend_column, :, None])[..., 0]
-            bent = _power(dev, plan.bend_weights)[..., None]
+            bent = _power(out[..., fast.n_joints:, :], plan.bend_weights)[..., None]
             local[..., plan.bend_joints, :] = np.matmul(plan.bend_out, bent)[..., 0]
-        flags = np.zeros(local.shape[:-1], bool)
-        flags[..., plan.joints] = missing[..., plan.devices]
-        flags[..., plan.unheard] = True
+        flags = np.empty(local.shape[:-1], bool)
+        flags[...] = fast.held
+        if missing.any():
+            flags[..., plan.joints] = missing[..., plan.devices]
         return local, flags
 
     def pose(self, device_quats: ArrayLike, missing: ArrayLike | None = None) -> tuple[Array, NDArray[np.bool_]]:
@@ -476,10 +527,13 @@ class Poser:
     def pose_frame(self, device_quats: ArrayLike, missing: ArrayLike | None = None) -> tuple[Array, NDArray[np.bool_]]:
         """One frame: local rotations (J, 4) and flags (J,) from device orientations (D, 4) (``missing`` (D,),
         default none). A missing device holds its last valid sample; one never heard yet follows its parent."""
-        q = quat.normalize(np.asarray(device_quats, np.float64))
+        q = np.asarray(device_quats, np.float64)
         n_dev = len(self.joints)
         if q.shape != (n_dev, 4):
             raise MappingError(f"posing one frame needs device orientations of shape ({n_dev}, 4), got {q.shape}")
+        norm2 = np.einsum("ij,ij->i", q, q)
+        # all present and non-zero (NaN fails the test): unit length in two steps, else quat.normalize's rules
+        q = q / np.sqrt(norm2)[:, None] if norm2.min() > 0 else quat.normalize(q)
         miss = np.zeros(n_dev, bool) if missing is None else np.asarray(missing, bool)
         if miss.shape != (n_dev,):
             raise MappingError(f"missing flags need shape ({n_dev},), got {miss.shape}")

@@ -189,9 +189,24 @@ def _message(address: str, args: Sequence[object]) -> osc_message_builder.OscMes
     return builder.build()
 
 
+_PRODUCT_LEFT = np.arange(4).repeat(4)  # a[_PRODUCT_LEFT] * b[_PRODUCT_RIGHT]: the 16 products a_m b_n
+_PRODUCT_RIGHT = np.tile(np.arange(4), 4)
+#: ``a ⊗ b = _HAMILTON @ (a_m b_n)``: the Hamilton product as a (4, 16) matrix of the products
+_HAMILTON = quat.multiply(np.eye(4)[:, None], np.eye(4)[None]).reshape(16, 4).T
+#: ``to_matrix(a) - I`` is quadratic in ``a``: (3, 3, 16), one coefficient per product ``a_m a_n``
+_ROTATION = np.zeros((3, 3, 16))
+for _m in range(4):
+    for _n in range(_m, 4):
+        _e = np.eye(4)
+        _f = quat.to_matrix(_e[_m] + _e[_n]) - quat.to_matrix(_e[_m]) - quat.to_matrix(_e[_n]) + np.eye(3) \
+            if _m != _n else quat.to_matrix(_e[_m]) - np.eye(3)
+        _ROTATION[:, :, 4 * _m + _n] = _f
+
+
 class _SendPlan:
-    """What is constant for one skeleton: the bones sent, each one's joint chain from its humanoid parent, and
-    the bundle's bytes around the float values (laid out once by python-osc, filled in per frame)."""
+    """What is constant for one skeleton: the bones sent, each one's joint chain from its humanoid parent (padded
+    with an identity joint to one length), and the bundle's bytes around the float values (laid out once by
+    python-osc, filled in per frame). Not for two threads at once: it keeps its output buffer."""
 
     def __init__(self, skeleton: Skeleton) -> None:
         self.skeleton = skeleton
@@ -210,10 +225,16 @@ class _SendPlan:
         self.chain = np.full((len(chains), max(len(c) for c in chains)), n, dtype=np.int64)  # n: identity, 0
         for k, c in enumerate(chains):
             self.chain[k, :len(c)] = c
-        self._longer = [np.flatnonzero(self.chain[:, step] < n) for step in range(self.chain.shape[1])]
         self.hips = self.names.index("Hips")
         self.rest_hips = skeleton.rest_positions()[bones["Hips"]]
-        self._offsets = np.vstack([skeleton.offsets, np.zeros(3)])
+        offsets = np.vstack([skeleton.offsets, np.zeros(3)])
+        self._first_offsets = offsets[self.chain[:, 0]]
+        self._root_rows = np.flatnonzero(self.chain[:, 0] == 0)  # the root joint's offset: the frame's root_pos
+        # further joints' offsets are the skeleton's: their rotation by the rotation so far is a fixed quadratic
+        # form of it, R(a) v = v + Σ (_ROTATION v)[., mn] a_m a_n
+        self._steps = [(self.chain[:, k], offsets[self.chain[:, k]],
+                        np.einsum("ijk,bj->bik", _ROTATION, offsets[self.chain[:, k]]))
+                       for k in range(1, self.chain.shape[1])]
         self._q = quat.identity((n + 1,))
         # the bundle laid out by python-osc once; per frame only the float32 values (each message's tail) change
         ok = _message("/VMC/Ext/OK", [1])
@@ -224,27 +245,64 @@ class _SendPlan:
         for m in (ok, t, *poses):
             builder.add_content(m)
         template = builder.build().dgram
-        self.head = template[:16] + _sized(ok.dgram) + _sized(t.dgram)[:-4]
-        self.prefixes = [_sized(m.dgram)[:-28] for m in poses]
-        if len(template) != len(self.head) + 4 + sum(len(p) + 28 for p in self.prefixes):
+        head = template[:16] + _sized(ok.dgram) + _sized(t.dgram)[:-4]
+        prefixes = [_sized(m.dgram)[:-28] for m in poses]
+        if len(template) != len(head) + 4 + sum(len(p) + 28 for p in prefixes):
             raise AssertionError("python-osc's bundle layout is not the one assumed here")
+        starts = [len(head)]  # where each run of float32 values begins: T, then 7 per pose message
+        at = len(head) + 4
+        for prefix in prefixes:
+            starts.append(at + len(prefix))
+            at += len(prefix) + 28
+        sizes = [4] + [28] * len(prefixes)
+        self._value_bytes = np.concatenate([np.arange(s0, s0 + k) for s0, k in zip(starts, sizes, strict=True)])
+        self._buffer = np.frombuffer(template, np.uint8).copy()
+        self._values = np.empty(1 + 7 * len(prefixes))  # T, then root and bones: p (3), q (x y z w)
+        self._values[4:8] = (0.0, 0.0, 0.0, 1.0)  # the root's rotation
+        # Y-up → Unity (x mirrored) and w x y z → x y z w, one row of signs over a gathered row
+        self._pose_signs = np.array([-1.0, 1.0, 1.0, 1.0, -1.0, -1.0, 1.0])
 
     def locals(self, local_q: NDArray[np.float64], root_pos: NDArray[np.float64]
                ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Each sent bone's rotation (B, 4) and position (B, 3) relative to its humanoid parent (the Hips':
         world), folding in the joints in between, in skeleton axes and units."""
-        q_all = self._q.copy()
+        q_all = self._q
         q_all[:-1] = local_q
-        off = self._offsets.copy()
-        off[0] = root_pos
-        first = self.chain[:, 0]
-        acc_q, acc_p = q_all[first], off[first]  # the first joint's offset is in the parent bone's own frame
-        for step in range(1, self.chain.shape[1]):  # only bones with joints in between go on
-            rows = self._longer[step]
-            joints = self.chain[rows, step]
-            acc_p[rows] += np.einsum("bij,bj->bi", quat.to_matrix(acc_q[rows]), off[joints])
-            acc_q[rows] = quat.multiply(acc_q[rows], q_all[joints])
+        acc_q = q_all[self.chain[:, 0]]
+        acc_p = self._first_offsets.copy()  # the first joint's offset is in the parent bone's own frame
+        acc_p[self._root_rows] = root_pos
+        for joints, offsets, rotated in self._steps:  # joints padded with the identity (offset 0) leave them be
+            squares = acc_q[:, _PRODUCT_LEFT] * acc_q[:, _PRODUCT_RIGHT]
+            acc_p += offsets + np.matmul(rotated, squares[:, :, None])[..., 0]
+            products = acc_q[:, _PRODUCT_LEFT] * q_all[joints][:, _PRODUCT_RIGHT]
+            acc_q = products @ _HAMILTON.T
         return acc_q, acc_p
+
+    def values(self, frame: PosedFrame) -> NDArray[np.float64]:
+        """The bundle's float values (float64, before the float32 rounding): T, then the root's and each bone's
+        ``px py pz qx qy qz qw`` in Unity axes and metres (kept by the plan: copy to keep them)."""
+        mpu = float(frame.meters_per_unit)
+        rot, pos = self.locals(np.asarray(frame.local_q, np.float64), np.asarray(frame.root_pos, np.float64))
+        norm2 = np.einsum("ij,ij->i", rot, rot)
+        rot = rot / np.sqrt(norm2)[:, None] if norm2.min() > 0 else quat.normalize(rot)
+        values = self._values
+        values[0] = frame.time_s
+        values[1:4] = (pos[self.hips] - self.rest_hips) * mpu * self._pose_signs[:3]
+        pos[self.hips] = self.rest_hips  # the Hips sit at their rest place on the root, which carries the motion
+        bones = values[8:].reshape(-1, 7)
+        bones[:, :3] = pos
+        bones[:, 3:] = rot[:, _TO_XYZW]
+        bones *= self._pose_signs
+        bones[:, :3] *= mpu
+        return values
+
+    def encode(self, frame: PosedFrame) -> bytes:
+        """The bundle of ``frame``: the template with the float32 values (big-endian) written in."""
+        self._buffer[self._value_bytes] = self.values(frame).astype(">f4").view(np.uint8)
+        return self._buffer.tobytes()
+
+
+_TO_XYZW = np.array([1, 2, 3, 0])
 
 
 def _sized(dgram: bytes) -> bytes:
@@ -254,24 +312,7 @@ def _sized(dgram: bytes) -> bytes:
 
 def encode_frame(frame: PosedFrame, plan: _SendPlan | None = None) -> bytes:
     """One VMC bundle (bytes) for ``frame``: OK, T, Root/Pos, then Bone/Pos per humanoid bone, parents first."""
-    plan = plan or _SendPlan(frame.skeleton)
-    mpu = float(frame.meters_per_unit)
-    rot, pos = plan.locals(np.asarray(frame.local_q, np.float64), np.asarray(frame.root_pos, np.float64))
-    hips_world = pos[plan.hips].copy()
-    pos[plan.hips] = plan.rest_hips  # the Hips sit at their rest place on the root, which carries the motion
-    values = np.empty((len(plan.prefixes), 7))
-    values[0, :3] = axes.unity_from_yup_vectors((hips_world - plan.rest_hips) * mpu)
-    values[0, 3:] = (0.0, 0.0, 0.0, 1.0)
-    values[1:, :3] = axes.unity_from_yup_vectors(pos * mpu)
-    q = axes.unity_from_yup_quats(quat.normalize(rot))
-    values[1:, 3:6] = q[:, 1:]
-    values[1:, 6] = q[:, 0]
-    raw = values.astype(">f4").tobytes()
-    parts = [plan.head, np.array([frame.time_s], ">f4").tobytes()]
-    for k, prefix in enumerate(plan.prefixes):
-        parts.append(prefix)
-        parts.append(raw[28 * k : 28 * (k + 1)])
-    return b"".join(parts)
+    return (plan or _SendPlan(frame.skeleton)).encode(frame)
 
 
 def meters_per_unit(skeleton: Skeleton, given: float | None = None) -> float:
