@@ -12,13 +12,33 @@ from orient2_core.formats.bvh import read_bvh
 from orient2_core.host import vmc
 from orient2_core.host.plugins import PosedFrame
 from orient2_core.model import frames, quat
-from orient2_core.model.skeleton import Animation
+from orient2_core.model.skeleton import Animation, Skeleton
 
 
 def _frames(anim: Animation, mpu: float, step: int = 7) -> list[PosedFrame]:
     n = len(anim.skeleton)
     return [PosedFrame(k / anim.rate_hz, 0.0, anim.skeleton, anim.rotations[k], anim.translations[k, 0],
                        np.zeros(n, bool), mpu) for k in range(0, anim.n_frames, step)]
+
+
+def _lifted(anim: Animation, rng: np.random.Generator) -> Animation:
+    """The clip under two more joints above its root (a world that moves and turns, a lift that turns; the old root
+    keeps its offset), so the Hips' chain is three joints long: the encoder's fold takes more than one step."""
+    sk = anim.skeleton
+    parents = np.concatenate([[-1, 0], np.where(sk.parents >= 0, sk.parents + 2, 1)])
+    skeleton = Skeleton(names=["World", "Lift", *sk.names], parents=parents,
+                        offsets=np.vstack([[0.0, 0.0, 0.0], [3.0, 12.0, -4.0], sk.offsets]))
+    n = anim.n_frames
+    rotations = np.concatenate([quat.normalize(rng.normal(size=(n, 2, 4))), anim.rotations], axis=1)
+    translations = np.concatenate([rng.normal(size=(n, 1, 3)) * 10.0, np.broadcast_to([3.0, 12.0, -4.0], (n, 1, 3)),
+                                   np.broadcast_to(sk.offsets, anim.translations.shape)], axis=1)
+    return Animation(skeleton, rotations, translations, anim.rate_hz)
+
+
+def _clips(paths: list) -> list[tuple[str, Animation]]:
+    rng = np.random.default_rng(5)
+    out = [(p.name, read_bvh(p)) for p in paths]
+    return [*out, (f"{out[0][0]} lifted", _lifted(out[0][1], rng))]
 
 
 def _python_osc_bundle(names: list[str], values: np.ndarray) -> bytes:
@@ -42,17 +62,17 @@ def _python_osc_bundle(names: list[str], values: np.ndarray) -> bytes:
 
 
 def test_bundle_bytes_are_python_oscs_for_the_same_values(bvh_clips):
-    for clip in bvh_clips:
-        anim = read_bvh(clip)
+    for name, anim in _clips(bvh_clips):
         plan = vmc._SendPlan(anim.skeleton)
         for frame in _frames(anim, 0.0254, step=13):
             data = vmc.encode_frame(frame, plan)
-            assert data == _python_osc_bundle(plan.names, plan.values(frame).copy()), clip.name
+            assert data == _python_osc_bundle(plan.names, plan.values(frame).copy()), name
 
 
 def test_values_are_each_bones_pose_relative_to_its_parent_bone(bvh_clips):
-    for clip in bvh_clips:
-        anim = read_bvh(clip)
+    clips = _clips(bvh_clips)
+    assert vmc._SendPlan(clips[-1][1].skeleton).chain.shape[1] == 3  # the lifted clip folds in two steps
+    for _, anim in clips:
         sk = anim.skeleton
         bones = vmc.humanoid_bones(sk)
         plan = vmc._SendPlan(sk)
@@ -70,7 +90,7 @@ def test_values_are_each_bones_pose_relative_to_its_parent_bone(bvh_clips):
                 while parent is not None and parent not in bones:
                     parent = vmc.HUMANOID_PARENT[parent]
                 if parent is None:
-                    rot, pos = world_rot[k, j], rest_hips
+                    rot, pos = world_rot[k, j], rest_hips  # the root carries how far they moved
                 else:
                     p = bones[parent]
                     rot = quat.multiply(quat.conjugate(world_rot[k, p]), world_rot[k, j])

@@ -189,9 +189,7 @@ def _message(address: str, args: Sequence[object]) -> osc_message_builder.OscMes
     return builder.build()
 
 
-_PRODUCT_LEFT = np.arange(4).repeat(4)  # a[_PRODUCT_LEFT] * b[_PRODUCT_RIGHT]: the 16 products a_m b_n
-_PRODUCT_RIGHT = np.tile(np.arange(4), 4)
-#: ``a ⊗ b = _HAMILTON @ (a_m b_n)``: the Hamilton product as a (4, 16) matrix of the products
+#: ``a ⊗ b = _HAMILTON @ (a_m b_n)``: the Hamilton product as a (4, 16) matrix of the products (index 4 m + n)
 _HAMILTON = quat.multiply(np.eye(4)[:, None], np.eye(4)[None]).reshape(16, 4).T
 #: ``to_matrix(a) - I`` is quadratic in ``a``: (3, 3, 16), one coefficient per product ``a_m a_n``
 _ROTATION = np.zeros((3, 3, 16))
@@ -201,6 +199,9 @@ for _m in range(4):
         _f = quat.to_matrix(_e[_m] + _e[_n]) - quat.to_matrix(_e[_m]) - quat.to_matrix(_e[_n]) + np.eye(3) \
             if _m != _n else quat.to_matrix(_e[_m]) - np.eye(3)
         _ROTATION[:, :, 4 * _m + _n] = _f
+#: Y-up → Unity: positions mirror x; rotations (w x y z) go out as x y z w with y and z negated
+_POSITION_SIGNS = np.array([-1.0, 1.0, 1.0])
+_WIRE_QUAT = np.array([[0, 1, 0, 0], [0, 0, -1, 0], [0, 0, 0, -1], [1, 0, 0, 0]], np.float64)  # (x, y, z, w)
 
 
 class _SendPlan:
@@ -227,15 +228,11 @@ class _SendPlan:
             self.chain[k, :len(c)] = c
         self.hips = self.names.index("Hips")
         self.rest_hips = skeleton.rest_positions()[bones["Hips"]]
-        offsets = np.vstack([skeleton.offsets, np.zeros(3)])
-        self._first_offsets = offsets[self.chain[:, 0]]
-        self._root_rows = np.flatnonzero(self.chain[:, 0] == 0)  # the root joint's offset: the frame's root_pos
-        # further joints' offsets are the skeleton's: their rotation by the rotation so far is a fixed quadratic
-        # form of it, R(a) v = v + Σ (_ROTATION v)[., mn] a_m a_n
-        self._steps = [(self.chain[:, k], offsets[self.chain[:, k]],
-                        np.einsum("ijk,bj->bik", _ROTATION, offsets[self.chain[:, k]]))
-                       for k in range(1, self.chain.shape[1])]
-        self._q = quat.identity((n + 1,))
+        self._offsets = np.vstack([skeleton.offsets, np.zeros(3)])
+        # what a frame's values are products of, flat: its joint rotations, the identity (joint n), its root position
+        self._source = np.concatenate([quat.identity((n + 1,)).reshape(-1), np.zeros(3)])
+        self._steps: list[tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64]]] = []
+        self._steps_mpu: float | None = None
         # the bundle laid out by python-osc once; per frame only the float32 values (each message's tail) change
         ok = _message("/VMC/Ext/OK", [1])
         t = _message("/VMC/Ext/T", [0.0])
@@ -258,42 +255,83 @@ class _SendPlan:
         self._value_bytes = np.concatenate([np.arange(s0, s0 + k) for s0, k in zip(starts, sizes, strict=True)])
         self._buffer = np.frombuffer(template, np.uint8).copy()
         self._values = np.empty(1 + 7 * len(prefixes))  # T, then root and bones: p (3), q (x y z w)
-        self._values[4:8] = (0.0, 0.0, 0.0, 1.0)  # the root's rotation
-        # Y-up → Unity (x mirrored) and w x y z → x y z w, one row of signs over a gathered row
-        self._pose_signs = np.array([-1.0, 1.0, 1.0, 1.0, -1.0, -1.0, 1.0])
+        self._poses = self._values[1:].reshape(-1, 7, 1)  # a view the last step's products are written into
 
-    def locals(self, local_q: NDArray[np.float64], root_pos: NDArray[np.float64]
-               ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """Each sent bone's rotation (B, 4) and position (B, 3) relative to its humanoid parent (the Hips':
-        world), folding in the joints in between, in skeleton axes and units."""
-        q_all = self._q
-        q_all[:-1] = local_q
-        acc_q = q_all[self.chain[:, 0]]
-        acc_p = self._first_offsets.copy()  # the first joint's offset is in the parent bone's own frame
-        acc_p[self._root_rows] = root_pos
-        for joints, offsets, rotated in self._steps:  # joints padded with the identity (offset 0) leave them be
-            squares = acc_q[:, _PRODUCT_LEFT] * acc_q[:, _PRODUCT_RIGHT]
-            acc_p += offsets + np.matmul(rotated, squares[:, :, None])[..., 0]
-            products = acc_q[:, _PRODUCT_LEFT] * q_all[joints][:, _PRODUCT_RIGHT]
-            acc_q = products @ _HAMILTON.T
-        return acc_q, acc_p
+    def _fold_steps(self, mpu: float) -> list[tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64]]]:
+        """The frame's values as products of pairs of numbers, summed by a matrix per step of the chain fold.
+
+        Rows: the root's message, then each bone's. Step ``k`` takes a row's rotation so far ``a`` (its chain's
+        first joint's at step 1) to ``a ⊗ q[chain k]`` and adds ``R(a) v`` to its position (``v`` the joint's
+        offset, fixed): ``R(a) v = v + Σ (_ROTATION v)[., mn] a_m a_n``. Per row 36 products: ``a_m a_n`` (16),
+        ``a_m q_n`` (16), the root position × 1 (3) and 1 × 1 (the fixed offsets). (left, right) are their
+        factors' flat indices into :attr:`_source` (step 1) or the previous step's rows (R × 4, w x y z) then
+        :attr:`_source`; the (R, 7, 36) matrix gives positions in Unity axes and metres and, at the last step, the
+        rotations as sent (x y z w, Unity axes). The Hips sit at their rest place on the root, which carries how
+        far they moved from it and no rotation. Joints padded with the identity (offset 0) change nothing."""
+        n_rot = len(self._source) - 3  # 4 (J + 1)
+        one, root_at = n_rot - 4, n_rot  # the identity's w; the root position
+        chain = self.chain if self.chain.shape[1] > 1 else np.hstack([self.chain, np.full((len(self.chain), 1),
+                                                                                          one // 4)])
+        chain = np.vstack([chain[self.hips], chain])  # the root's row follows the Hips' chain
+        rows, n_steps = len(chain), chain.shape[1] - 1
+        unity = _POSITION_SIGNS * mpu
+        m, n = np.arange(4).repeat(4), np.tile(np.arange(4), 4)
+        fixed = self._offsets[chain[:, 1:]].sum(axis=1) + np.where(chain[:, :1] == 0, 0.0, self._offsets[chain[:, 0]])
+        fixed[0] -= self.rest_hips  # the root: how far the Hips moved from their rest place
+        steps = []
+        for k in range(1, n_steps + 1):
+            shift = 0 if k == 1 else 4 * rows
+            acc = chain[:, :1] * 4 if k == 1 else np.arange(rows)[:, None] * 4
+            joint = shift + chain[:, k:k + 1] * 4
+            left = np.hstack([acc + m, acc + m, np.full((rows, 3), shift + one), np.full((rows, 1), shift + one)])
+            right = np.hstack([acc + n, joint + n, shift + root_at + np.arange(3)[None].repeat(rows, 0),
+                               np.full((rows, 1), shift + one)])
+            matrix = np.zeros((rows, 7, 36))
+            matrix[:, :3, :16] = np.einsum("ijk,bj->bik", _ROTATION, self._offsets[chain[:, k]]) * unity[:, None]
+            matrix[:, 3:, 16:32] = _WIRE_QUAT @ _HAMILTON if k == n_steps else _HAMILTON
+            if k == 1:
+                matrix[chain[:, 0] == 0, :3, 32:35] = np.diag(unity)
+                matrix[:, :3, 35] = fixed * unity
+            matrix[1 + self.hips, :3] = 0.0  # the Hips' position: their rest place
+            if k == 1:
+                matrix[1 + self.hips, :3, 35] = self.rest_hips * unity
+            if k == n_steps:
+                matrix[0, 3:] = 0.0
+                matrix[0, 6, 35] = 1.0  # the root's rotation: none (w = 1)
+            steps.append((left.reshape(-1), right.reshape(-1), matrix))
+        return steps
 
     def values(self, frame: PosedFrame) -> NDArray[np.float64]:
         """The bundle's float values (float64, before the float32 rounding): T, then the root's and each bone's
-        ``px py pz qx qy qz qw`` in Unity axes and metres (kept by the plan: copy to keep them)."""
+        ``px py pz qx qy qz qw`` relative to its humanoid parent (the Hips': world), folding in the joints in
+        between, in Unity axes and metres (kept by the plan: copy to keep them)."""
         mpu = float(frame.meters_per_unit)
-        rot, pos = self.locals(np.asarray(frame.local_q, np.float64), np.asarray(frame.root_pos, np.float64))
-        norm2 = np.einsum("ij,ij->i", rot, rot)
-        rot = rot / np.sqrt(norm2)[:, None] if norm2.min() > 0 else quat.normalize(rot)
+        if mpu != self._steps_mpu:
+            self._steps, self._steps_mpu = self._fold_steps(mpu), mpu
+        base = self._source
+        n_rot = len(base) - 3
+        base[:n_rot - 4] = np.asarray(frame.local_q, np.float64).reshape(-1)
+        base[n_rot:] = frame.root_pos
+        poses, source, moved = self._poses, base, None
+        for k, (left, right, matrix) in enumerate(self._steps):
+            products = (source[left] * source[right]).reshape(len(matrix), 36, 1)
+            if k + 1 == len(self._steps):
+                np.matmul(matrix, products, out=poses)
+            else:  # a longer chain: the rotations so far feed the next step, the positions add up
+                out = np.matmul(matrix, products)[..., 0]
+                moved = out[:, :3] if moved is None else moved + out[:, :3]
+                source = np.concatenate([out[:, 3:].reshape(-1), base])
         values = self._values
         values[0] = frame.time_s
-        values[1:4] = (pos[self.hips] - self.rest_hips) * mpu * self._pose_signs[:3]
-        pos[self.hips] = self.rest_hips  # the Hips sit at their rest place on the root, which carries the motion
-        bones = values[8:].reshape(-1, 7)
-        bones[:, :3] = pos
-        bones[:, 3:] = rot[:, _TO_XYZW]
-        bones *= self._pose_signs
-        bones[:, :3] *= mpu
+        pose = poses[..., 0]
+        if moved is not None:
+            pose[:, :3] += moved
+        rot = pose[:, 3:]
+        norm2 = np.einsum("ij,ij->i", rot, rot)
+        if norm2.min() > 0:
+            np.divide(rot, np.sqrt(norm2)[:, None], out=rot)
+        else:  # nothing a rotation can be made of (NaN, zeros): quat.normalize's identity
+            rot[:] = quat.normalize(rot[:, [3, 0, 1, 2]])[:, [1, 2, 3, 0]]
         return values
 
     def encode(self, frame: PosedFrame) -> bytes:
@@ -301,8 +339,6 @@ class _SendPlan:
         self._buffer[self._value_bytes] = self.values(frame).astype(">f4").view(np.uint8)
         return self._buffer.tobytes()
 
-
-_TO_XYZW = np.array([1, 2, 3, 0])
 
 
 def _sized(dgram: bytes) -> bytes:
