@@ -66,3 +66,27 @@ def test_slow_or_failing_plugin_never_blocks_the_capture():
     assert runner.dropped["slow"] > 150 and len(slow.times) + runner.dropped["slow"] >= 195
     assert slow.times == sorted(slow.times) and slow.times[-1] == 199 / 64  # the newest frame is never dropped
     assert "receiver broke" in runner.errors["broken"] and len(broken.times) == 1 and broken.closed.is_set()
+
+
+def test_a_full_queue_drops_the_oldest_frames_and_counts_them_exactly():
+    class Blocked(Collect):
+        def __init__(self) -> None:
+            super().__init__("blocked")
+            self.started, self.go = threading.Event(), threading.Event()
+
+        def handle(self, f: PosedFrame) -> None:
+            self.started.set()
+            self.go.wait(5.0)
+            super().handle(f)
+
+    plugin = Blocked()
+    runner = PluginRunner([plugin], max_queued=4)
+    runner.submit(frame(0))
+    assert plugin.started.wait(5.0)  # frame 0 is being handled: the queue is empty again
+    for i in range(1, 50):
+        runner.submit(frame(i))
+    assert runner.dropped["blocked"] == 45  # frames 1..45 made room for the newer ones
+    plugin.go.set()
+    runner.close()
+    assert plugin.times == [i / 64 for i in (0, 46, 47, 48, 49)]  # everything queued is handed over on close
+    assert runner.handled["blocked"] == 5 and runner.dropped["blocked"] == 45 and plugin.closed.is_set()

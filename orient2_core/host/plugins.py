@@ -15,11 +15,12 @@ not a file replaced atomically at the end.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
-import queue
 import sys
 import threading
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -65,46 +66,62 @@ class FramePlugin(Protocol):
     def close(self) -> None: ...
 
 
-_STOP = object()
-
-
 class _Worker:
-    """One plugin on its own thread behind its own bounded queue (a slow plugin never delays another)."""
+    """One plugin on its own thread behind its own bounded queue (a slow plugin never delays another).
+
+    The queue is a ``deque`` whose ``maxlen`` drops the oldest frame, and the thread sleeps on a bare lock the
+    submitter releases: handing a frame over is an append and a release, with none of ``queue.Queue``'s
+    Python-level locking on the capture's path or on the plugin's way to its frame."""
 
     def __init__(self, plugin: FramePlugin, max_queued: int) -> None:
         self.plugin = plugin
-        self.dropped = 0
         self.handled = 0
         self.error: str | None = None
-        self._queue: queue.Queue[object] = queue.Queue(maxsize=max(1, int(max_queued)))
+        self._items: deque[object] = deque(maxlen=max(1, int(max_queued)))
+        self._put = 0  # frames submitted (the submitter's count) and taken (the thread's): the rest were dropped
+        self._taken = 0
+        self._wake = threading.Lock()
+        self._wake.acquire()  # locked: nothing to do; the submitter releases it when it adds something
+        self._closing = False
         self._thread = threading.Thread(target=self._run, name=f"orient2-plugin-{plugin.name}", daemon=True)
         self._thread.start()
 
+    @property
+    def dropped(self) -> int:
+        return max(0, self._put - self._taken - len(self._items))
+
     def put(self, item: object) -> None:
-        """Queue ``item`` without waiting, dropping the oldest queued frame to make room."""
-        while True:
-            try:
-                self._queue.put_nowait(item)
-                return
-            except queue.Full:
-                try:
-                    self._queue.get_nowait()
-                    self.dropped += 1
-                except queue.Empty:
-                    pass
+        """Queue ``item`` without waiting; a full queue drops its oldest frame to make room."""
+        self._items.append(item)
+        self._put += 1
+        self._signal()
+
+    def _signal(self) -> None:
+        if self._wake.locked():
+            with contextlib.suppress(RuntimeError):  # released meanwhile: the thread is awake anyway
+                self._wake.release()
 
     def _run(self) -> None:
-        while (item := self._queue.get()) is not _STOP:
-            if self.error is not None:
-                continue
-            try:
-                self.plugin.handle(item)  # type: ignore[arg-type]
-                self.handled += 1
-            except Exception as exc:  # a plugin's failure must never reach the capture
-                self.error = f"{type(exc).__name__}: {exc}"
+        items = self._items
+        while True:
+            self._wake.acquire()
+            while items:
+                item = items.popleft()
+                self._taken += 1
+                if self.error is not None:
+                    continue
+                try:
+                    self.plugin.handle(item)  # type: ignore[arg-type]
+                    self.handled += 1
+                except Exception as exc:  # a plugin's failure must never reach the capture
+                    self.error = f"{type(exc).__name__}: {exc}"
+            if self._closing:
+                return
 
     def close(self, timeout_s: float) -> None:
-        self.put(_STOP)
+        """Hand over what is queued, stop the thread (waiting at most ``timeout_s``) and close the plugin."""
+        self._closing = True
+        self._signal()
         self._thread.join(timeout=timeout_s)
         try:
             self.plugin.close()
