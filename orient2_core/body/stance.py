@@ -32,9 +32,12 @@ root keeps the stance root position here; :mod:`orient2_core.body.root_motion` m
 
 **Fast path** (:class:`Poser`): everything constant for one skeleton and calibration is set up once — per device the
 4×4 matrix of ``Q ↦ M* H* ⊗ Q ⊗ O*``, per mapped joint its nearest mapped ancestor and the stance locals of the
-unmapped joints in between (the parent's world rotation is ``W_ancestor ⊗ P``, ``P`` constant) — so a frame costs
-a few small array products whatever the joint count: :meth:`Poser.pose_frame` for live use, :meth:`Poser.pose`
-(and :func:`pose`) the same maths over a frame axis. A ``Poser`` holds each device's last valid sample across calls.
+unmapped joints in between (the parent's world rotation is ``W_ancestor ⊗ P``, ``P`` constant) — and folded into
+one bilinear map (:meth:`_Plan.bilinear`): a joint's local rotation, and each bending chain's deviation, are sums
+of products of one component of the ancestor's device quaternion and one of the joint's, so a frame costs one
+gather, one product and one small matrix product whatever the joint count, plus the bending chains' shares:
+:meth:`Poser.pose_frame` for live use, :meth:`Poser.pose` (and :func:`pose`) the same maths over a frame axis. A
+``Poser`` holds each device's last valid sample across calls.
 """
 
 from __future__ import annotations
@@ -280,15 +283,16 @@ def _power(q: Array, t: Array) -> Array:
     numpy's per-call overhead there), a batch through numpy."""
     if q.ndim == 2:
         return np.array(_power_rows(q.tolist(), t.tolist()))
-    w = np.abs(q[..., :1])
-    v = q[..., 1:] * np.sign(q[..., :1] + (q[..., :1] == 0))
-    n = np.sqrt(np.sum(v * v, axis=-1, keepdims=True))
+    flip = np.where(q[..., :1] < 0, -1.0, 1.0)  # the shorter arc: w ≥ 0
+    w = q[..., :1] * flip
+    v = q[..., 1:] * flip
+    n = np.sqrt(np.einsum("...i,...i->...", v, v))[..., None]
     th = t[:, None] * np.arctan2(n, w)
-    scale = np.sin(th) / np.maximum(n, 1e-300)
-    scale = np.where(n > 1e-12, scale, t[:, None])
+    small = n <= 1e-12  # no axis to speak of: the first-order limit, v t
+    scale = np.where(small, t[:, None], np.sin(th) / np.where(small, 1.0, n))
     out = np.empty_like(q)
     out[..., :1] = np.cos(th)
-    out[..., 1:] = v * scale
+    np.multiply(v, scale, out=out[..., 1:])
     return out
 
 
@@ -427,18 +431,9 @@ class _Bilinear:
     held: NDArray[np.bool_]
 
 
-def _conj_left_table() -> tuple[NDArray[np.int64], Array]:
-    """Index and sign tables with ``q[..., INDEX] * SIGN`` = the left-multiplication matrix of ``conj(q)``."""
-    basis = _left_matrices(quat.conjugate(np.eye(4)))  # (k, 4, 4): the matrix of conj(e_k)
-    return np.argmax(np.abs(basis), axis=0), np.sum(basis, axis=0)
-
-
 def _left_matrices(a: Array) -> Array:
     """(..., 4, 4) matrices ``L`` with ``L @ q = a ⊗ q`` for quaternions ``a`` (..., 4)."""
     return np.swapaxes(quat.multiply(a[..., None, :], np.eye(4)), -1, -2)
-
-
-_CONJ_LEFT_INDEX, _CONJ_LEFT_SIGN = _conj_left_table()
 
 
 class Poser:
