@@ -479,17 +479,25 @@ class Poser:
         """Local rotations (..., J, 4) and held flags (..., J) from filled unit quaternions (..., D + 1, 4) whose
         last row is the identity (the world rotation above the topmost mapped joints)."""
         fast = plan.bilinear(self._to_segment, self._stance)
+        single = q.ndim == 2  # one frame: index rows directly (numpy's fancy indexing behind an axis is slower)
         flat = q.reshape(*q.shape[:-2], -1)
-        products = flat[..., fast.left] * flat[..., fast.right]  # every q_left,m q_right,n the map needs
+        products = flat.take(fast.left, axis=-1) * flat.take(fast.right, axis=-1)  # the q_left,m q_right,n needed
         out = np.matmul(fast.tensor, products.reshape(*q.shape[:-2], -1, 16, 1))[..., 0]
         local = np.ascontiguousarray(out[..., :fast.n_joints, :])  # unmapped joints: their stance rotation
         if plan.bend_joints.size:  # the trunk bends along its untracked joints (_Plan._bend_chains)
             bent = _power(out[..., fast.n_joints:, :], plan.bend_weights)[..., None]
-            local[..., plan.bend_joints, :] = np.matmul(plan.bend_out, bent)[..., 0]
+            rows = np.matmul(plan.bend_out, bent)[..., 0]
+            if single:
+                local[plan.bend_joints] = rows
+            else:
+                local[..., plan.bend_joints, :] = rows
         flags = np.empty(local.shape[:-1], bool)
         flags[...] = fast.held
         if missing.any():
-            flags[..., plan.joints] = missing[..., plan.devices]
+            if single:
+                flags[plan.joints] = missing[plan.devices]
+            else:
+                flags[..., plan.joints] = missing[..., plan.devices]
         return local, flags
 
     def pose(self, device_quats: ArrayLike, missing: ArrayLike | None = None) -> tuple[Array, NDArray[np.bool_]]:
