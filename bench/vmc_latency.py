@@ -9,7 +9,9 @@ frame's capture time, which pairs it with the instant the frame left the API. Re
 
 - the **link latency** of those frames (device sample → frame out of the API, the host API's own figure);
 - a **raw UDP baseline**: datagrams of a bundle's size, time-stamped, sent at the frame rate from a thread of this
-  process to the same receiver — what the OS and scheduler alone add right now.
+  process to the same receiver — what the OS and scheduler alone add right now;
+- the **work** per frame, timed in a hot loop after the run over the frames it posed (posing the frame, making its
+  bundle): what is work in the stages and what is waiting; and the garbage collector's pauses during the run.
 
 Goal (issue 13): VMC adds ≤ 1 ms at p99.
 
@@ -19,6 +21,7 @@ Goal (issue 13): VMC adds ≤ 1 ms at p99.
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import os
 import socket
@@ -94,6 +97,23 @@ out.flush()
 """
 
 
+def hot_work_ms(capture: Capture, frames: list, sender: VmcSender) -> dict[str, dict[str, float | None]]:
+    """Per-call times (ms) of posing a frame and making its bundle, in a hot loop over ``frames``."""
+    poser, columns = capture._poser, capture.columns
+    pose_s, encode_s = [], []
+    for f in frames * 3:
+        q = f.quat[columns]
+        t0 = time.perf_counter()
+        local, held = poser.pose_frame(q, np.isnan(q[:, 0]))
+        t1 = time.perf_counter()
+        encode_frame(PosedFrame(f.frame_time_s, 0.0, capture.skeleton, local, np.zeros(3), held,
+                                capture.meters_per_unit), sender._plan)
+        t2 = time.perf_counter()
+        pose_s.append(t1 - t0)
+        encode_s.append(t2 - t1)
+    return {"pose a frame": percentiles_ms(pose_s), "make its bundle": percentiles_ms(encode_s)}
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--devices", type=int, default=15)
@@ -121,6 +141,16 @@ def main() -> int:
             time.sleep(max(0.0, t_next - time.monotonic()))
             sock.sendto(b"RAW" + struct.pack("<d", time.monotonic()) + pad, ("127.0.0.1", port))
 
+    gc_pauses_s: list[float] = []
+    gc_started = [0.0]
+
+    def gc_timer(phase: str, info: dict) -> None:
+        if phase == "start":
+            gc_started[0] = time.perf_counter()
+        else:
+            gc_pauses_s.append(time.perf_counter() - gc_started[0])
+
+    seen: list = []
     try:
         path = station.stdout.readline().strip()
         with Network.open(path) as net, socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as raw:
@@ -145,10 +175,14 @@ def main() -> int:
             capture = Capture(ids, RATE_HZ, skeleton=skeleton, mapping=mapping, calibration=calibration,
                               meters_per_unit=meters_per_unit(skeleton))
             capture.plugins = runner  # the engine poses every frame and hands it to the timed runner
+            gc.callbacks.append(gc_timer)
             for frame in stamped():
                 capture.feed([frame])
+                if len(seen) < 400:
+                    seen.append(frame)
                 if not baseline.is_alive() and sender.sent:
                     baseline.start()
+            gc.callbacks.remove(gc_timer)
             stop.set()
             baseline.join()
             runner.close()
@@ -180,6 +214,7 @@ def main() -> int:
               "encode + sendto": [sender.sent_s[k] - sender.taken_s[k] for k in keys],
               "UDP to the receiver process": [recv_s[k] - sender.sent_s[k] for k in keys]}
     stages_ms = {name: percentiles_ms(v) for name, v in stages.items()}
+    work_ms = hot_work_ms(capture, seen, sender)
     result = {"devices": args.devices, "rate_hz": RATE_HZ, "seconds": args.seconds,
               "load_avg_1min": round(os.getloadavg()[0], 2), "frames_out": len(out_s), "bundles_received": len(vmc_s),
               "bundles_sent": sender.sent, "plugin_dropped": runner.dropped[sender.name],
@@ -188,7 +223,9 @@ def main() -> int:
                                        is not None else None for k in ("p50", "p99")},
               "ratio_vmc_to_raw_udp": {k: round(vmc_ms[k] / raw_ms[k], 2) if raw_ms[k] else None
                                        for k in ("p50", "p99")},
-              "stages_ms": stages_ms, "goal_p99_ms": 1.0,
+              "stages_ms": stages_ms, "hot_work_ms": work_ms,
+              "gc_pauses": {"count": len(gc_pauses_s), "max_ms": round(max(gc_pauses_s, default=0.0) * 1e3, 3)},
+              "goal_p99_ms": 1.0,
               "goal_met": vmc_ms["p99"] is not None and vmc_ms["p99"] <= 1.0}
     if args.json:
         print(json.dumps(result))
@@ -206,6 +243,11 @@ def main() -> int:
     print("  of which")
     for name, v in stages_ms.items():
         print(f"    {name:<42}{v['p50']:>9.3f}{v['p99']:>9.3f}{v['max']:>9.3f}")
+    print("  work per frame (hot loop after the run)")
+    for name, v in work_ms.items():
+        print(f"    {name:<42}{v['p50']:>9.3f}{v['p99']:>9.3f}{v['max']:>9.3f}")
+    print(f"garbage collections during the run: {result['gc_pauses']['count']}, longest "
+          f"{result['gc_pauses']['max_ms']:.3f} ms")
     ratio = result["ratio_vmc_to_raw_udp"]
     print(f"VMC / raw UDP: p50 {ratio['p50']}x, p99 {ratio['p99']}x; goal VMC p99 <= 1 ms: "
           f"{'met' if result['goal_met'] else 'NOT met'}")
