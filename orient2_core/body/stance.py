@@ -279,10 +279,7 @@ def _trunk_ends(skeleton: Skeleton, mapping: Mapping) -> frozenset[int]:
 
 def _power(q: Array, t: Array) -> Array:
     """``q^t`` (..., E, 4) for unit quaternions (..., E, 4) and exponents (E,): the rotation by ``t`` times the
-    angle about the same axis (shorter arc). One frame's few rows go through :func:`_power_rows` (plain floats beat
-    numpy's per-call overhead there), a batch through numpy."""
-    if q.ndim == 2:
-        return np.array(_power_rows(q.tolist(), t.tolist()))
+    angle about the same axis (shorter arc); :func:`_power_rows` for one frame's few rows, in plain floats."""
     flip = np.where(q[..., :1] < 0, -1.0, 1.0)  # the shorter arc: w ≥ 0
     w = q[..., :1] * flip
     v = q[..., 1:] * flip
@@ -297,7 +294,7 @@ def _power(q: Array, t: Array) -> Array:
 
 
 def _power_rows(q: list[list[float]], t: list[float]) -> list[tuple[float, float, float, float]]:
-    """:func:`_power` of rows of plain floats."""
+    """:func:`_power` of rows of plain floats (numpy's per-call overhead would dominate on a few rows)."""
     out = []
     for (w, x, y, z), e in zip(q, t, strict=True):
         if w < 0:  # the shorter arc
@@ -365,7 +362,8 @@ class _Plan:
             held = np.zeros(n_joints, bool)
             held[self.unheard] = True
             self._bilinear = _Bilinear(tensor.reshape(-1, 4, 16), (left[:, None] * 4 + np.arange(4).repeat(4)).ravel(),
-                                       (right[:, None] * 4 + np.tile(np.arange(4), 4)).ravel(), n_joints, held)
+                                       (right[:, None] * 4 + np.tile(np.arange(4), 4)).ravel(), n_joints, held,
+                                       self.bend_weights.tolist(), self.bend_out.tolist())
         return self._bilinear
 
     def _bend_chains(self, skeleton: Skeleton, stance: Array,
@@ -429,6 +427,8 @@ class _Bilinear:
     right: NDArray[np.int64]
     n_joints: int
     held: NDArray[np.bool_]
+    bend_weights: list[float]  # the plan's, as plain floats for one frame
+    bend_out: list[list[list[float]]]
 
 
 def _left_matrices(a: Array) -> Array:
@@ -476,28 +476,39 @@ class Poser:
         return plan
 
     def _locals(self, q: Array, missing: NDArray[np.bool_], plan: _Plan) -> tuple[Array, NDArray[np.bool_]]:
-        """Local rotations (..., J, 4) and held flags (..., J) from filled unit quaternions (..., D + 1, 4) whose
+        """Local rotations (N, J, 4) and held flags (N, J) from filled unit quaternions (N, D + 1, 4) whose
         last row is the identity (the world rotation above the topmost mapped joints)."""
         fast = plan.bilinear(self._to_segment, self._stance)
-        single = q.ndim == 2  # one frame: index rows directly (numpy's fancy indexing behind an axis is slower)
-        flat = q.reshape(*q.shape[:-2], -1)
+        flat = q.reshape(len(q), q.shape[1] * 4)
         products = flat.take(fast.left, axis=-1) * flat.take(fast.right, axis=-1)  # the q_left,m q_right,n needed
-        out = np.matmul(fast.tensor, products.reshape(*q.shape[:-2], -1, 16, 1))[..., 0]
-        local = np.ascontiguousarray(out[..., :fast.n_joints, :])  # unmapped joints: their stance rotation
+        out = np.matmul(fast.tensor, products.reshape(len(q), len(fast.tensor), 16, 1))[..., 0]
+        local = np.ascontiguousarray(out[:, :fast.n_joints])  # unmapped joints: their stance rotation
         if plan.bend_joints.size:  # the trunk bends along its untracked joints (_Plan._bend_chains)
-            bent = _power(out[..., fast.n_joints:, :], plan.bend_weights)[..., None]
-            rows = np.matmul(plan.bend_out, bent)[..., 0]
-            if single:
-                local[plan.bend_joints] = rows
-            else:
-                local[..., plan.bend_joints, :] = rows
+            bent = _power(out[:, fast.n_joints:], plan.bend_weights)[..., None]
+            local[:, plan.bend_joints] = np.matmul(plan.bend_out, bent)[..., 0]
         flags = np.empty(local.shape[:-1], bool)
         flags[...] = fast.held
-        if missing.any():
-            if single:
-                flags[plan.joints] = missing[plan.devices]
-            else:
-                flags[..., plan.joints] = missing[..., plan.devices]
+        flags[:, plan.joints] = missing[:, plan.devices]
+        return local, flags
+
+    def _frame_locals(self, q: Array, missing: NDArray[np.bool_] | None, plan: _Plan
+                      ) -> tuple[Array, NDArray[np.bool_]]:
+        """:meth:`_locals` of one frame (D + 1, 4), in as few numpy calls as it takes (a live frame's cost is
+        mostly the calls' overhead): the bending chains' shares in plain floats. ``missing`` None: none."""
+        fast = plan.bilinear(self._to_segment, self._stance)
+        flat = q.reshape(-1)
+        out = np.matmul(fast.tensor, (flat[fast.left] * flat[fast.right]).reshape(-1, 16, 1)).reshape(-1, 4)
+        local = out[:fast.n_joints]  # the first rows: contiguous
+        if plan.bend_joints.size:  # D^w for each share, then L = bend_out @ D^w
+            shares = _power_rows(out[fast.n_joints:].tolist(), fast.bend_weights)
+            local[plan.bend_joints] = [[m0[0] * w + m0[1] * x + m0[2] * y + m0[3] * z,
+                                        m1[0] * w + m1[1] * x + m1[2] * y + m1[3] * z,
+                                        m2[0] * w + m2[1] * x + m2[2] * y + m2[3] * z,
+                                        m3[0] * w + m3[1] * x + m3[2] * y + m3[3] * z]
+                                       for (m0, m1, m2, m3), (w, x, y, z) in zip(fast.bend_out, shares, strict=True)]
+        flags = fast.held.copy()
+        if missing is not None:
+            flags[plan.joints] = missing[plan.devices]
         return local, flags
 
     def pose(self, device_quats: ArrayLike, missing: ArrayLike | None = None) -> tuple[Array, NDArray[np.bool_]]:
@@ -537,17 +548,18 @@ class Poser:
         norm2 = np.einsum("ij,ij->i", q, q)
         # all present and non-zero (NaN fails the test): unit length in two steps, else quat.normalize's rules
         q = q / np.sqrt(norm2)[:, None] if norm2.min() > 0 else quat.normalize(q)
-        miss = np.zeros(n_dev, bool) if missing is None else np.asarray(missing, bool)
-        if miss.shape != (n_dev,):
+        miss = None if missing is None else np.asarray(missing, bool)
+        if miss is not None and miss.shape != (n_dev,):
             raise MappingError(f"missing flags need shape ({n_dev},), got {miss.shape}")
-        if miss.any():
+        if miss is not None and miss.any():
             q = np.where(miss[:, None], self.last, q)
             self.heard = self.heard | ~miss
         else:
+            miss = None
             self.heard[:] = True
         self.last = q
         self._frame[:-1] = q
-        return self._locals(self._frame, miss, self._plan(self.heard))
+        return self._frame_locals(self._frame, miss, self._plan(self.heard))
 
 
 def pose(skeleton: Skeleton, calibration: Calibration, device_quats: ArrayLike,
