@@ -231,6 +231,8 @@ class _SendPlan:
         self._offsets = np.vstack([skeleton.offsets, np.zeros(3)])
         # what a frame's values are products of, flat: its joint rotations, the identity (joint n), its root position
         self._source = np.concatenate([quat.identity((n + 1,)).reshape(-1), np.zeros(3)])
+        self._source_q = self._source[:4 * n].reshape(n, 4)  # views: where a frame's numbers go
+        self._source_root = self._source[4 * n + 4:]
         self._steps: list[tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64]]] = []
         self._steps_mpu: float | None = None
         # the bundle laid out by python-osc once; per frame only the float32 values (each message's tail) change
@@ -256,6 +258,8 @@ class _SendPlan:
         self._buffer = np.frombuffer(template, np.uint8).copy()
         self._values = np.empty(1 + 7 * len(prefixes))  # T, then root and bones: p (3), q (x y z w)
         self._poses = self._values[1:].reshape(-1, 7, 1)  # a view the last step's products are written into
+        self._float32 = np.empty(len(self._values), ">f4")  # the values as sent, and their bytes (a view)
+        self._float32_bytes = self._float32.view(np.uint8)
 
     def _fold_steps(self, mpu: float) -> list[tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64]]]:
         """The frame's values as products of pairs of numbers, summed by a matrix per step of the chain fold.
@@ -309,9 +313,8 @@ class _SendPlan:
         if mpu != self._steps_mpu:
             self._steps, self._steps_mpu = self._fold_steps(mpu), mpu
         base = self._source
-        n_rot = len(base) - 3
-        base[:n_rot - 4] = np.asarray(frame.local_q, np.float64).reshape(-1)
-        base[n_rot:] = frame.root_pos
+        self._source_q[...] = frame.local_q
+        self._source_root[...] = frame.root_pos
         poses, source, moved = self._poses, base, None
         for k, (left, right, matrix) in enumerate(self._steps):
             products = (source[left] * source[right]).reshape(len(matrix), 36, 1)
@@ -328,7 +331,7 @@ class _SendPlan:
             pose[:, :3] += moved
         rot = pose[:, 3:]
         norm2 = np.einsum("ij,ij->i", rot, rot)
-        if norm2.min() > 0:
+        if np.minimum.reduce(norm2) > 0:
             np.divide(rot, np.sqrt(norm2)[:, None], out=rot)
         else:  # nothing a rotation can be made of (NaN, zeros): quat.normalize's identity
             rot[:] = quat.normalize(rot[:, [3, 0, 1, 2]])[:, [1, 2, 3, 0]]
@@ -336,7 +339,8 @@ class _SendPlan:
 
     def encode(self, frame: PosedFrame) -> bytes:
         """The bundle of ``frame``: the template with the float32 values (big-endian) written in."""
-        self._buffer[self._value_bytes] = self.values(frame).astype(">f4").view(np.uint8)
+        self._float32[...] = self.values(frame)
+        self._buffer[self._value_bytes] = self._float32_bytes
         return self._buffer.tobytes()
 
 
