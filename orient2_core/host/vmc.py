@@ -191,17 +191,24 @@ def _message(address: str, args: Sequence[object]) -> osc_message_builder.OscMes
 
 #: ``a ⊗ b = _HAMILTON @ (a_m b_n)``: the Hamilton product as a (4, 16) matrix of the products (index 4 m + n)
 _HAMILTON = quat.multiply(np.eye(4)[:, None], np.eye(4)[None]).reshape(16, 4).T
-#: ``to_matrix(a) - I`` is quadratic in ``a``: (3, 3, 16), one coefficient per product ``a_m a_n``
-_ROTATION = np.zeros((3, 3, 16))
-for _m in range(4):
-    for _n in range(_m, 4):
-        _e = np.eye(4)
-        _f = quat.to_matrix(_e[_m] + _e[_n]) - quat.to_matrix(_e[_m]) - quat.to_matrix(_e[_n]) + np.eye(3) \
-            if _m != _n else quat.to_matrix(_e[_m]) - np.eye(3)
-        _ROTATION[:, :, 4 * _m + _n] = _f
-#: Y-up → Unity: positions mirror x; rotations (w x y z) go out as x y z w with y and z negated
-_POSITION_SIGNS = np.array([-1.0, 1.0, 1.0])
-_WIRE_QUAT = np.array([[0, 1, 0, 0], [0, 0, -1, 0], [0, 0, 0, -1], [1, 0, 0, 0]], np.float64)  # (x, y, z, w)
+
+
+def _rotation_quadratic() -> NDArray[np.float64]:
+    """``to_matrix(a) - I`` is quadratic in ``a``: its (3, 3, 16) coefficients, one per product ``a_m a_n``."""
+    out = np.zeros((3, 3, 16))
+    e, eye3 = np.eye(4), np.eye(3)
+    for m in range(4):
+        out[:, :, 5 * m] = quat.to_matrix(e[m]) - eye3
+        for n in range(m + 1, 4):
+            out[:, :, 4 * m + n] = quat.to_matrix(e[m] + e[n]) - quat.to_matrix(e[m]) - quat.to_matrix(e[n]) + eye3
+    return out
+
+
+_ROTATION = _rotation_quadratic()
+#: Y-up → Unity (:mod:`orient2_core.model.frames`): the positions' signs, and the rotation (w x y z) → as sent
+#: (x y z w, Unity axes) as a matrix
+_POSITION_SIGNS = axes.UNITY_FROM_YUP_MATRIX.diagonal().copy()
+_WIRE_QUAT = (np.eye(4) * axes.unity_from_yup_quats(np.ones(4)))[[1, 2, 3, 0]]
 
 
 class _SendPlan:
@@ -342,7 +349,6 @@ class _SendPlan:
         self._float32[...] = self.values(frame)
         self._buffer[self._value_bytes] = self._float32_bytes
         return self._buffer.tobytes()
-
 
 
 def _sized(dgram: bytes) -> bytes:
