@@ -547,7 +547,7 @@ class Poser:
             raise MappingError(f"posing one frame needs device orientations of shape ({n_dev}, 4), got {q.shape}")
         norm2 = np.einsum("ij,ij->i", q, q)
         # all present and non-zero (NaN fails the test): unit length in two steps, else quat.normalize's rules
-        q = q / np.sqrt(norm2)[:, None] if norm2.min() > 0 else quat.normalize(q)
+        q = q / np.sqrt(norm2)[:, None] if np.minimum.reduce(norm2) > 0 else quat.normalize(q)
         miss = None if missing is None else np.asarray(missing, bool)
         if miss is not None and miss.shape != (n_dev,):
             raise MappingError(f"missing flags need shape ({n_dev},), got {miss.shape}")
