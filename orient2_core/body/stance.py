@@ -36,9 +36,12 @@ root keeps the stance root position here; :mod:`orient2_core.body.root_motion` m
 
 **Fast path** (:class:`Poser`): everything constant for one skeleton and calibration is set up once — per device the
 4×4 matrix of ``Q ↦ M* H* ⊗ Q ⊗ O*``, per mapped joint its nearest mapped ancestor and the stance locals of the
-unmapped joints in between (the parent's world rotation is ``W_ancestor ⊗ P``, ``P`` constant) — so a frame costs
-a few small array products whatever the joint count: :meth:`Poser.pose_frame` for live use, :meth:`Poser.pose`
-(and :func:`pose`) the same maths over a frame axis. A ``Poser`` holds each device's last valid sample across calls.
+unmapped joints in between (the parent's world rotation is ``W_ancestor ⊗ P``, ``P`` constant) — and folded into
+one bilinear map (:meth:`_Plan.bilinear`): a joint's local rotation, and each bending chain's deviation, are sums
+of products of one component of the ancestor's device quaternion and one of the joint's, so a frame costs one
+gather, one product and one small matrix product whatever the joint count, plus the bending chains' shares:
+:meth:`Poser.pose_frame` for live use, :meth:`Poser.pose` (and :func:`pose`) the same maths over a frame axis. A
+``Poser`` holds each device's last valid sample across calls.
 """
 
 from __future__ import annotations
@@ -365,16 +368,30 @@ def _share_per_axis(dev: Array, plan: _Plan) -> Array:
 
 def _power(q: Array, t: Array) -> Array:
     """``q^t`` (..., E, 4) for unit quaternions (..., E, 4) and exponents (E,): the rotation by ``t`` times the
-    angle about the same axis (shorter arc)."""
-    w = np.abs(q[..., :1])
-    v = q[..., 1:] * np.sign(q[..., :1] + (q[..., :1] == 0))
-    n = np.sqrt(np.sum(v * v, axis=-1, keepdims=True))
+    angle about the same axis (shorter arc); :func:`_power_rows` for one frame's few rows, in plain floats."""
+    flip = np.where(q[..., :1] < 0, -1.0, 1.0)  # the shorter arc: w ≥ 0
+    w = q[..., :1] * flip
+    v = q[..., 1:] * flip
+    n = np.sqrt(np.einsum("...i,...i->...", v, v))[..., None]
     th = t[:, None] * np.arctan2(n, w)
-    scale = np.sin(th) / np.maximum(n, 1e-300)
-    scale = np.where(n > 1e-12, scale, t[:, None])
+    small = n <= 1e-12  # no axis to speak of: the first-order limit, v t
+    scale = np.where(small, t[:, None], np.sin(th) / np.where(small, 1.0, n))
     out = np.empty_like(q)
     out[..., :1] = np.cos(th)
-    out[..., 1:] = v * scale
+    np.multiply(v, scale, out=out[..., 1:])
+    return out
+
+
+def _power_rows(q: list[list[float]], t: list[float]) -> list[tuple[float, float, float, float]]:
+    """:func:`_power` of rows of plain floats (numpy's per-call overhead would dominate on a few rows)."""
+    out = []
+    for (w, x, y, z), e in zip(q, t, strict=True):
+        if w < 0:  # the shorter arc
+            w, x, y, z = -w, -x, -y, -z
+        n = math.sqrt(x * x + y * y + z * z)
+        th = e * math.atan2(n, w)
+        scale = math.sin(th) / n if n > 1e-12 else e  # no axis to speak of: the first-order limit
+        out.append((math.cos(th), x * scale, y * scale, z * scale))
     return out
 
 
@@ -411,6 +428,32 @@ class _Plan:
         self.between = _left_matrices(quat.conjugate(between))
         self.unheard = np.array([j for k, j in enumerate(joints) if not heard[k]], np.int64)
         self._bend_chains(skeleton, stance, device_of, bend_ends, bend)
+        self._bilinear: _Bilinear | None = None
+
+    def bilinear(self, to_segment: Array, stance: Array) -> _Bilinear:
+        """The plan folded with the devices' segment matrices ``to_segment`` (D + 1, 4, 4) into one bilinear map
+        (built once, then cached): a heard joint's local rotation ``B ⊗ W_anchor* ⊗ W`` with ``W = T Q`` is
+        bilinear in the anchor's and the joint's device quaternions, and so is each bending chain's deviation
+        ``X ⊗ Xs*`` (rows after the joints', in ``bend_joints`` order); the other joints' ``stance`` rotations
+        are the constant term, through the identity row ``D`` of the quaternions (``1 · 1``)."""
+        if self._bilinear is None:
+            n_joints, n_dev = len(stance), len(to_segment) - 1
+            basis = _left_matrices(quat.conjugate(np.eye(4)))  # L(conj(w)) = Σ_k w_k basis[k]
+            rel = np.einsum("kib,rkm,rbn->rimn", basis, to_segment[self.anchors], to_segment[self.devices])
+            tensor = np.zeros((n_joints + self.bend_column.size, 4, 4, 4))
+            tensor[np.arange(n_joints), :, 0, 0] = stance
+            tensor[self.joints] = np.einsum("rai,rimn->ramn", self.between, rel)
+            tensor[n_joints:] = np.einsum("rai,rimn->ramn", self.bend_dev, rel[self.bend_column])
+            left = np.full(len(tensor), n_dev)
+            right = np.full(len(tensor), n_dev)
+            left[self.joints], right[self.joints] = self.anchors, self.devices
+            left[n_joints:], right[n_joints:] = self.anchors[self.bend_column], self.devices[self.bend_column]
+            held = np.zeros(n_joints, bool)
+            held[self.unheard] = True
+            self._bilinear = _Bilinear(tensor.reshape(-1, 4, 16), (left[:, None] * 4 + np.arange(4).repeat(4)).ravel(),
+                                       (right[:, None] * 4 + np.tile(np.arange(4), 4)).ravel(), n_joints, held,
+                                       self.bend_weights.tolist(), self.bend_out.tolist())
+        return self._bilinear
 
     def _bend_chains(self, skeleton: Skeleton, stance: Array,
                      device_of: dict[int, int], bend_ends: frozenset[int], bend: str) -> None:
@@ -470,18 +513,25 @@ class _Plan:
         self.bend_prev = np.array(prev_rows, np.int64)
 
 
-def _conj_left_table() -> tuple[NDArray[np.int64], Array]:
-    """Index and sign tables with ``q[..., INDEX] * SIGN`` = the left-multiplication matrix of ``conj(q)``."""
-    basis = _left_matrices(quat.conjugate(np.eye(4)))  # (k, 4, 4): the matrix of conj(e_k)
-    return np.argmax(np.abs(basis), axis=0), np.sum(basis, axis=0)
+@dataclass(frozen=True)
+class _Bilinear:
+    """A plan's posing as one bilinear map of the device quaternions ``q`` (D + 1, 4), flattened (``f``): row
+    ``r`` of the output is ``tensor[r] @ (f[left[r]] * f[right[r]])`` (``left``/``right``: (R, 16) flat indices,
+    here raveled), the first ``n_joints`` rows the joints' local rotations, the rest the bending chains'
+    deviations; ``held`` (J,) the flags of a frame with nothing missing (the joints never heard)."""
+
+    tensor: Array
+    left: NDArray[np.int64]
+    right: NDArray[np.int64]
+    n_joints: int
+    held: NDArray[np.bool_]
+    bend_weights: list[float]  # the plan's, as plain floats for one frame
+    bend_out: list[list[list[float]]]
 
 
 def _left_matrices(a: Array) -> Array:
     """(..., 4, 4) matrices ``L`` with ``L @ q = a ⊗ q`` for quaternions ``a`` (..., 4)."""
     return np.swapaxes(quat.multiply(a[..., None, :], np.eye(4)), -1, -2)
-
-
-_CONJ_LEFT_INDEX, _CONJ_LEFT_SIGN = _conj_left_table()
 
 
 class Poser:
@@ -524,24 +574,43 @@ class Poser:
         return plan
 
     def _locals(self, q: Array, missing: NDArray[np.bool_], plan: _Plan) -> tuple[Array, NDArray[np.bool_]]:
-        """Local rotations (..., J, 4) and held flags (..., J) from filled unit quaternions (..., D + 1, 4) whose
+        """Local rotations (N, J, 4) and held flags (N, J) from filled unit quaternions (N, D + 1, 4) whose
         last row is the identity (the world rotation above the topmost mapped joints)."""
-        world = np.einsum("dab,...db->...da", self._to_segment, q)
-        anchor = world[..., plan.anchors, :]
-        # conj(W_anchor) ⊗ W as a matrix product: the left-multiplication matrix of a conjugate is a signed
-        # permutation of its components (far cheaper than quat.multiply on a few rows)
-        relative = np.einsum("...jib,...jb->...ji", anchor[..., _CONJ_LEFT_INDEX] * _CONJ_LEFT_SIGN,
-                             world[..., plan.devices, :])
-        local = np.empty((*q.shape[:-2], *self._stance.shape))
-        local[...] = self._stance  # unmapped (and never-heard) joints keep their stance rotation
-        local[..., plan.joints, :] = np.einsum("jab,...jb->...ja", plan.between, relative)
+        fast = plan.bilinear(self._to_segment, self._stance)
+        flat = q.reshape(len(q), q.shape[1] * 4)
+        products = flat.take(fast.left, axis=-1) * flat.take(fast.right, axis=-1)  # the q_left,m q_right,n needed
+        out = np.matmul(fast.tensor, products.reshape(len(q), len(fast.tensor), 16, 1))[..., 0]
+        local = np.ascontiguousarray(out[:, :fast.n_joints])  # unmapped joints: their stance rotation
         if plan.bend_joints.size:  # the trunk bends along its untracked joints (_Plan._bend_chains)
-            dev = np.matmul(plan.bend_dev, relative[..., plan.bend_column, :, None])[..., 0]
+            dev = out[:, fast.n_joints:]
             bent = (_power(dev, plan.bend_weights) if plan.bend_axes is None else _share_per_axis(dev, plan))[..., None]
-            local[..., plan.bend_joints, :] = np.matmul(plan.bend_out, bent)[..., 0]
-        flags = np.zeros(local.shape[:-1], bool)
-        flags[..., plan.joints] = missing[..., plan.devices]
-        flags[..., plan.unheard] = True
+            local[:, plan.bend_joints] = np.matmul(plan.bend_out, bent)[..., 0]
+        flags = np.empty(local.shape[:-1], bool)
+        flags[...] = fast.held
+        flags[:, plan.joints] = missing[:, plan.devices]
+        return local, flags
+
+    def _frame_locals(self, q: Array, missing: NDArray[np.bool_] | None, plan: _Plan
+                      ) -> tuple[Array, NDArray[np.bool_]]:
+        """:meth:`_locals` of one frame (D + 1, 4), in as few numpy calls as it takes (a live frame's cost is
+        mostly the calls' overhead): the bending chains' shares in plain floats. ``missing`` None: none."""
+        fast = plan.bilinear(self._to_segment, self._stance)
+        flat = q.reshape(-1)
+        out = np.matmul(fast.tensor, (flat[fast.left] * flat[fast.right]).reshape(-1, 16, 1)).reshape(-1, 4)
+        local = out[:fast.n_joints]  # the first rows: contiguous
+        if plan.bend_joints.size and plan.bend_axes is not None:  # the anatomical shares: per axis, in numpy
+            shares = _share_per_axis(out[fast.n_joints:], plan)
+            local[plan.bend_joints] = np.matmul(plan.bend_out, shares[:, :, None])[:, :, 0]
+        elif plan.bend_joints.size:  # D^w for each share, then L = bend_out @ D^w
+            shares = _power_rows(out[fast.n_joints:].tolist(), fast.bend_weights)
+            local[plan.bend_joints] = [[m0[0] * w + m0[1] * x + m0[2] * y + m0[3] * z,
+                                        m1[0] * w + m1[1] * x + m1[2] * y + m1[3] * z,
+                                        m2[0] * w + m2[1] * x + m2[2] * y + m2[3] * z,
+                                        m3[0] * w + m3[1] * x + m3[2] * y + m3[3] * z]
+                                       for (m0, m1, m2, m3), (w, x, y, z) in zip(fast.bend_out, shares, strict=True)]
+        flags = fast.held.copy()
+        if missing is not None:
+            flags[plan.joints] = missing[plan.devices]
         return local, flags
 
     def pose(self, device_quats: ArrayLike, missing: ArrayLike | None = None) -> tuple[Array, NDArray[np.bool_]]:
@@ -574,21 +643,25 @@ class Poser:
     def pose_frame(self, device_quats: ArrayLike, missing: ArrayLike | None = None) -> tuple[Array, NDArray[np.bool_]]:
         """One frame: local rotations (J, 4) and flags (J,) from device orientations (D, 4) (``missing`` (D,),
         default none). A missing device holds its last valid sample; one never heard yet follows its parent."""
-        q = quat.normalize(np.asarray(device_quats, np.float64))
+        q = np.asarray(device_quats, np.float64)
         n_dev = len(self.joints)
         if q.shape != (n_dev, 4):
             raise MappingError(f"posing one frame needs device orientations of shape ({n_dev}, 4), got {q.shape}")
-        miss = np.zeros(n_dev, bool) if missing is None else np.asarray(missing, bool)
-        if miss.shape != (n_dev,):
+        norm2 = np.einsum("ij,ij->i", q, q)
+        # all present and non-zero (NaN fails the test): unit length in two steps, else quat.normalize's rules
+        q = q / np.sqrt(norm2)[:, None] if np.minimum.reduce(norm2) > 0 else quat.normalize(q)
+        miss = None if missing is None else np.asarray(missing, bool)
+        if miss is not None and miss.shape != (n_dev,):
             raise MappingError(f"missing flags need shape ({n_dev},), got {miss.shape}")
-        if miss.any():
+        if miss is not None and miss.any():
             q = np.where(miss[:, None], self.last, q)
             self.heard = self.heard | ~miss
         else:
+            miss = None
             self.heard[:] = True
         self.last = q
         self._frame[:-1] = q
-        return self._locals(self._frame, miss, self._plan(self.heard))
+        return self._frame_locals(self._frame, miss, self._plan(self.heard))
 
 
 def pose(skeleton: Skeleton, calibration: Calibration, device_quats: ArrayLike,

@@ -189,9 +189,32 @@ def _message(address: str, args: Sequence[object]) -> osc_message_builder.OscMes
     return builder.build()
 
 
+#: ``a ⊗ b = _HAMILTON @ (a_m b_n)``: the Hamilton product as a (4, 16) matrix of the products (index 4 m + n)
+_HAMILTON = quat.multiply(np.eye(4)[:, None], np.eye(4)[None]).reshape(16, 4).T
+
+
+def _rotation_quadratic() -> NDArray[np.float64]:
+    """``to_matrix(a) - I`` is quadratic in ``a``: its (3, 3, 16) coefficients, one per product ``a_m a_n``."""
+    out = np.zeros((3, 3, 16))
+    e, eye3 = np.eye(4), np.eye(3)
+    for m in range(4):
+        out[:, :, 5 * m] = quat.to_matrix(e[m]) - eye3
+        for n in range(m + 1, 4):
+            out[:, :, 4 * m + n] = quat.to_matrix(e[m] + e[n]) - quat.to_matrix(e[m]) - quat.to_matrix(e[n]) + eye3
+    return out
+
+
+_ROTATION = _rotation_quadratic()
+#: Y-up → Unity (:mod:`orient2_core.model.frames`): the positions' signs, and the rotation (w x y z) → as sent
+#: (x y z w, Unity axes) as a matrix
+_POSITION_SIGNS = axes.UNITY_FROM_YUP_MATRIX.diagonal().copy()
+_WIRE_QUAT = (np.eye(4) * axes.unity_from_yup_quats(np.ones(4)))[[1, 2, 3, 0]]
+
+
 class _SendPlan:
-    """What is constant for one skeleton: the bones sent, each one's joint chain from its humanoid parent, and
-    the bundle's bytes around the float values (laid out once by python-osc, filled in per frame)."""
+    """What is constant for one skeleton: the bones sent, each one's joint chain from its humanoid parent (padded
+    with an identity joint to one length), and the bundle's bytes around the float values (laid out once by
+    python-osc, filled in per frame). Not for two threads at once: it keeps its output buffer."""
 
     def __init__(self, skeleton: Skeleton) -> None:
         self.skeleton = skeleton
@@ -210,11 +233,15 @@ class _SendPlan:
         self.chain = np.full((len(chains), max(len(c) for c in chains)), n, dtype=np.int64)  # n: identity, 0
         for k, c in enumerate(chains):
             self.chain[k, :len(c)] = c
-        self._longer = [np.flatnonzero(self.chain[:, step] < n) for step in range(self.chain.shape[1])]
         self.hips = self.names.index("Hips")
         self.rest_hips = skeleton.rest_positions()[bones["Hips"]]
         self._offsets = np.vstack([skeleton.offsets, np.zeros(3)])
-        self._q = quat.identity((n + 1,))
+        # what a frame's values are products of, flat: its joint rotations, the identity (joint n), its root position
+        self._source = np.concatenate([quat.identity((n + 1,)).reshape(-1), np.zeros(3)])
+        self._source_q = self._source[:4 * n].reshape(n, 4)  # views: where a frame's numbers go
+        self._source_root = self._source[4 * n + 4:]
+        self._steps: list[tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64]]] = []
+        self._steps_mpu: float | None = None
         # the bundle laid out by python-osc once; per frame only the float32 values (each message's tail) change
         ok = _message("/VMC/Ext/OK", [1])
         t = _message("/VMC/Ext/T", [0.0])
@@ -224,27 +251,104 @@ class _SendPlan:
         for m in (ok, t, *poses):
             builder.add_content(m)
         template = builder.build().dgram
-        self.head = template[:16] + _sized(ok.dgram) + _sized(t.dgram)[:-4]
-        self.prefixes = [_sized(m.dgram)[:-28] for m in poses]
-        if len(template) != len(self.head) + 4 + sum(len(p) + 28 for p in self.prefixes):
+        head = template[:16] + _sized(ok.dgram) + _sized(t.dgram)[:-4]
+        prefixes = [_sized(m.dgram)[:-28] for m in poses]
+        if len(template) != len(head) + 4 + sum(len(p) + 28 for p in prefixes):
             raise AssertionError("python-osc's bundle layout is not the one assumed here")
+        starts = [len(head)]  # where each run of float32 values begins: T, then 7 per pose message
+        at = len(head) + 4
+        for prefix in prefixes:
+            starts.append(at + len(prefix))
+            at += len(prefix) + 28
+        sizes = [4] + [28] * len(prefixes)
+        self._value_bytes = np.concatenate([np.arange(s0, s0 + k) for s0, k in zip(starts, sizes, strict=True)])
+        self._buffer = np.frombuffer(template, np.uint8).copy()
+        self._values = np.empty(1 + 7 * len(prefixes))  # T, then root and bones: p (3), q (x y z w)
+        self._poses = self._values[1:].reshape(-1, 7, 1)  # a view the last step's products are written into
+        self._float32 = np.empty(len(self._values), ">f4")  # the values as sent, and their bytes (a view)
+        self._float32_bytes = self._float32.view(np.uint8)
 
-    def locals(self, local_q: NDArray[np.float64], root_pos: NDArray[np.float64]
-               ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """Each sent bone's rotation (B, 4) and position (B, 3) relative to its humanoid parent (the Hips':
-        world), folding in the joints in between, in skeleton axes and units."""
-        q_all = self._q.copy()
-        q_all[:-1] = local_q
-        off = self._offsets.copy()
-        off[0] = root_pos
-        first = self.chain[:, 0]
-        acc_q, acc_p = q_all[first], off[first]  # the first joint's offset is in the parent bone's own frame
-        for step in range(1, self.chain.shape[1]):  # only bones with joints in between go on
-            rows = self._longer[step]
-            joints = self.chain[rows, step]
-            acc_p[rows] += np.einsum("bij,bj->bi", quat.to_matrix(acc_q[rows]), off[joints])
-            acc_q[rows] = quat.multiply(acc_q[rows], q_all[joints])
-        return acc_q, acc_p
+    def _fold_steps(self, mpu: float) -> list[tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64]]]:
+        """The frame's values as products of pairs of numbers, summed by a matrix per step of the chain fold.
+
+        Rows: the root's message, then each bone's. Step ``k`` takes a row's rotation so far ``a`` (its chain's
+        first joint's at step 1) to ``a ⊗ q[chain k]`` and adds ``R(a) v`` to its position (``v`` the joint's
+        offset, fixed): ``R(a) v = v + Σ (_ROTATION v)[., mn] a_m a_n``. Per row 36 products: ``a_m a_n`` (16),
+        ``a_m q_n`` (16), the root position × 1 (3) and 1 × 1 (the fixed offsets). (left, right) are their
+        factors' flat indices into :attr:`_source` (step 1) or the previous step's rows (R × 4, w x y z) then
+        :attr:`_source`; the (R, 7, 36) matrix gives positions in Unity axes and metres and, at the last step, the
+        rotations as sent (x y z w, Unity axes). The Hips sit at their rest place on the root, which carries how
+        far they moved from it and no rotation. Joints padded with the identity (offset 0) change nothing."""
+        n_rot = len(self._source) - 3  # 4 (J + 1)
+        one, root_at = n_rot - 4, n_rot  # the identity's w; the root position
+        chain = self.chain if self.chain.shape[1] > 1 else np.hstack([self.chain, np.full((len(self.chain), 1),
+                                                                                          one // 4)])
+        chain = np.vstack([chain[self.hips], chain])  # the root's row follows the Hips' chain
+        rows, n_steps = len(chain), chain.shape[1] - 1
+        unity = _POSITION_SIGNS * mpu
+        m, n = np.arange(4).repeat(4), np.tile(np.arange(4), 4)
+        fixed = self._offsets[chain[:, 1:]].sum(axis=1) + np.where(chain[:, :1] == 0, 0.0, self._offsets[chain[:, 0]])
+        fixed[0] -= self.rest_hips  # the root: how far the Hips moved from their rest place
+        steps = []
+        for k in range(1, n_steps + 1):
+            shift = 0 if k == 1 else 4 * rows
+            acc = chain[:, :1] * 4 if k == 1 else np.arange(rows)[:, None] * 4
+            joint = shift + chain[:, k:k + 1] * 4
+            left = np.hstack([acc + m, acc + m, np.full((rows, 3), shift + one), np.full((rows, 1), shift + one)])
+            right = np.hstack([acc + n, joint + n, shift + root_at + np.arange(3)[None].repeat(rows, 0),
+                               np.full((rows, 1), shift + one)])
+            matrix = np.zeros((rows, 7, 36))
+            matrix[:, :3, :16] = np.einsum("ijk,bj->bik", _ROTATION, self._offsets[chain[:, k]]) * unity[:, None]
+            matrix[:, 3:, 16:32] = _WIRE_QUAT @ _HAMILTON if k == n_steps else _HAMILTON
+            if k == 1:
+                matrix[chain[:, 0] == 0, :3, 32:35] = np.diag(unity)
+                matrix[:, :3, 35] = fixed * unity
+            matrix[1 + self.hips, :3] = 0.0  # the Hips' position: their rest place
+            if k == 1:
+                matrix[1 + self.hips, :3, 35] = self.rest_hips * unity
+            if k == n_steps:
+                matrix[0, 3:] = 0.0
+                matrix[0, 6, 35] = 1.0  # the root's rotation: none (w = 1)
+            steps.append((left.reshape(-1), right.reshape(-1), matrix))
+        return steps
+
+    def values(self, frame: PosedFrame) -> NDArray[np.float64]:
+        """The bundle's float values (float64, before the float32 rounding): T, then the root's and each bone's
+        ``px py pz qx qy qz qw`` relative to its humanoid parent (the Hips': world), folding in the joints in
+        between, in Unity axes and metres (kept by the plan: copy to keep them)."""
+        mpu = float(frame.meters_per_unit)
+        if mpu != self._steps_mpu:
+            self._steps, self._steps_mpu = self._fold_steps(mpu), mpu
+        base = self._source
+        self._source_q[...] = frame.local_q
+        self._source_root[...] = frame.root_pos
+        poses, source, moved = self._poses, base, None
+        for k, (left, right, matrix) in enumerate(self._steps):
+            products = (source[left] * source[right]).reshape(len(matrix), 36, 1)
+            if k + 1 == len(self._steps):
+                np.matmul(matrix, products, out=poses)
+            else:  # a longer chain: the rotations so far feed the next step, the positions add up
+                out = np.matmul(matrix, products)[..., 0]
+                moved = out[:, :3] if moved is None else moved + out[:, :3]
+                source = np.concatenate([out[:, 3:].reshape(-1), base])
+        values = self._values
+        values[0] = frame.time_s
+        pose = poses[..., 0]
+        if moved is not None:
+            pose[:, :3] += moved
+        rot = pose[:, 3:]
+        norm2 = np.einsum("ij,ij->i", rot, rot)
+        if np.minimum.reduce(norm2) > 0:
+            np.divide(rot, np.sqrt(norm2)[:, None], out=rot)
+        else:  # nothing a rotation can be made of (NaN, zeros): quat.normalize's identity
+            rot[:] = quat.normalize(rot[:, [3, 0, 1, 2]])[:, [1, 2, 3, 0]]
+        return values
+
+    def encode(self, frame: PosedFrame) -> bytes:
+        """The bundle of ``frame``: the template with the float32 values (big-endian) written in."""
+        self._float32[...] = self.values(frame)
+        self._buffer[self._value_bytes] = self._float32_bytes
+        return self._buffer.tobytes()
 
 
 def _sized(dgram: bytes) -> bytes:
@@ -254,24 +358,7 @@ def _sized(dgram: bytes) -> bytes:
 
 def encode_frame(frame: PosedFrame, plan: _SendPlan | None = None) -> bytes:
     """One VMC bundle (bytes) for ``frame``: OK, T, Root/Pos, then Bone/Pos per humanoid bone, parents first."""
-    plan = plan or _SendPlan(frame.skeleton)
-    mpu = float(frame.meters_per_unit)
-    rot, pos = plan.locals(np.asarray(frame.local_q, np.float64), np.asarray(frame.root_pos, np.float64))
-    hips_world = pos[plan.hips].copy()
-    pos[plan.hips] = plan.rest_hips  # the Hips sit at their rest place on the root, which carries the motion
-    values = np.empty((len(plan.prefixes), 7))
-    values[0, :3] = axes.unity_from_yup_vectors((hips_world - plan.rest_hips) * mpu)
-    values[0, 3:] = (0.0, 0.0, 0.0, 1.0)
-    values[1:, :3] = axes.unity_from_yup_vectors(pos * mpu)
-    q = axes.unity_from_yup_quats(quat.normalize(rot))
-    values[1:, 3:6] = q[:, 1:]
-    values[1:, 6] = q[:, 0]
-    raw = values.astype(">f4").tobytes()
-    parts = [plan.head, np.array([frame.time_s], ">f4").tobytes()]
-    for k, prefix in enumerate(plan.prefixes):
-        parts.append(prefix)
-        parts.append(raw[28 * k : 28 * (k + 1)])
-    return b"".join(parts)
+    return (plan or _SendPlan(frame.skeleton)).encode(frame)
 
 
 def meters_per_unit(skeleton: Skeleton, given: float | None = None) -> float:
