@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import os
 import subprocess
 import sys
 import threading
@@ -29,12 +30,19 @@ class Emulator:
     last_line: str = ""
 
 
+#: The emulator's niceness: it stands in for basestation and devices, hardware that takes no CPU from the host
+#: being measured, so on a 2-core machine it must not delay the host's threads (it keeps real time at any priority:
+#: it simulates 15 devices several times faster than real time).
+EMULATOR_NICE = 10
+
+
 @contextlib.contextmanager
 def emulator(n_devices: int) -> Iterator[Emulator]:
-    """Start the emulated basestation with ``n_devices`` simulated devices in a subprocess; stop it on exit."""
+    """Start the emulated basestation with ``n_devices`` simulated devices in a subprocess (at ``EMULATOR_NICE``);
+    stop it on exit."""
     proc = subprocess.Popen([sys.executable, "-m", "orient2_core.cli", "basestation", "--simulate", str(n_devices)],
                             cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            stdin=subprocess.DEVNULL)
+                            stdin=subprocess.DEVNULL, preexec_fn=lambda: os.nice(EMULATOR_NICE))
     emu = Emulator("")
     try:
         emu.path = proc.stdout.readline().strip()

@@ -90,3 +90,35 @@ def test_a_full_queue_drops_the_oldest_frames_and_counts_them_exactly():
     runner.close()
     assert plugin.times == [i / 64 for i in (0, 46, 47, 48, 49)]  # everything queued is handed over on close
     assert runner.handled["blocked"] == 5 and runner.dropped["blocked"] == 45 and plugin.closed.is_set()
+
+
+def test_an_inline_plugin_runs_on_the_submitters_thread_and_a_failing_one_is_switched_off():
+    class Inline(Collect):
+        inline = True
+
+        def handle(self, f: PosedFrame) -> None:
+            self.threads.append(threading.get_ident())
+            super().handle(f)
+
+    ok, broken, threaded = Inline("ok"), Inline("broken", fail_at=3), Collect("threaded")
+    ok.threads, broken.threads = [], []
+    runner = PluginRunner([ok, broken, threaded], max_queued=1000)
+    for i in range(50):
+        runner.submit(frame(i))  # no exception reaches the capture
+    assert ok.times == [i / 64 for i in range(50)]  # handled before submit returned: no queue, no thread
+    assert set(ok.threads) == {threading.get_ident()}
+    runner.close()
+    assert runner.handled == {"ok": 50, "broken": 3, "threaded": 50}
+    assert runner.dropped == {"ok": 0, "broken": 0, "threaded": 0}
+    assert "receiver broke" in runner.errors["broken"] and len(broken.times) == 3
+    assert ok.closed.is_set() and broken.closed.is_set() and threaded.closed.is_set()
+
+
+def test_the_vmc_sender_is_inline():
+    from orient2_core.host.vmc import VmcSender
+
+    sender = VmcSender("127.0.0.1", 9)
+    try:
+        assert sender.inline and sender._sock.getblocking() is False  # it may run on the capture's thread
+    finally:
+        sender.close()

@@ -4,7 +4,9 @@ positioning). VMC out and the live line log are plugins; the capture engine driv
 A plugin is anything with ``handle(frame)`` and ``close()`` (:class:`FramePlugin`). Plugins never block a
 capture: :class:`PluginRunner` hands frames to each on a thread of its own through a small bounded queue, so a
 slow or stopped receiver drops frames (counted per plugin in :attr:`PluginRunner.dropped`) while the take keeps
-them all.
+them all. A plugin whose ``handle`` cannot block and costs a fraction of a millisecond may say ``inline = True``
+(VMC out: a non-blocking UDP send); the runner then calls it on the capture's thread, which saves the hand-off to
+another thread (the interpreter lock's turn, milliseconds at the 99th percentile), with the same error rule.
 A plugin that raises is reported once and switched off; the capture goes on.
 
 :class:`LineLog` is the simplest plugin: one JSON object per posed frame and line (time, joint names once in the
@@ -60,6 +62,8 @@ class FramePlugin(Protocol):
     """Receives posed frames on the runner's thread; ``close`` is called once when the capture ends."""
 
     name: str
+    # inline (optional, default False): handle never blocks and is cheap, so the runner may call it on the capture's
+    # thread (see the module docstring)
 
     def handle(self, frame: PosedFrame) -> None: ...
 
@@ -129,12 +133,44 @@ class _Worker:
             self.error = self.error or f"{type(exc).__name__}: {exc}"
 
 
+class _Inline:
+    """An ``inline`` plugin, called on the submitter's thread: nothing is queued, so nothing is dropped here (the
+    plugin counts what it could not send); an exception switches it off as on a thread of its own."""
+
+    dropped = 0
+
+    def __init__(self, plugin: FramePlugin) -> None:
+        self.plugin = plugin
+        self.handled = 0
+        self.error: str | None = None
+
+    def put(self, item: PosedFrame) -> None:
+        if self.error is not None:
+            return
+        try:
+            self.plugin.handle(item)
+            self.handled += 1
+        except Exception as exc:  # a plugin's failure must never reach the capture
+            self.error = f"{type(exc).__name__}: {exc}"
+
+    def close(self, timeout_s: float) -> None:
+        try:
+            self.plugin.close()
+        except Exception as exc:
+            self.error = self.error or f"{type(exc).__name__}: {exc}"
+
+
+def _worker(plugin: FramePlugin, max_queued: int) -> _Worker | _Inline:
+    return _Inline(plugin) if getattr(plugin, "inline", False) else _Worker(plugin, max_queued)
+
+
 class PluginRunner:
-    """Runs each of ``plugins`` on a thread of its own; :meth:`submit` never blocks."""
+    """Runs each of ``plugins`` on a thread of its own (``inline`` ones on the submitter's); :meth:`submit` never
+    blocks."""
 
     def __init__(self, plugins: Sequence[FramePlugin], max_queued: int = 4) -> None:
         self.max_queued = int(max_queued)
-        self._workers = [_Worker(p, self.max_queued) for p in plugins]
+        self._workers = [_worker(p, self.max_queued) for p in plugins]
 
     def replace(self, plugins: Sequence[FramePlugin], timeout_s: float = 2.0) -> None:
         """Run ``plugins`` from now on: those already running go on undisturbed, the others are closed."""
@@ -143,7 +179,7 @@ class PluginRunner:
         for worker in self._workers:
             if id(worker.plugin) not in wanted:
                 worker.close(timeout_s)
-        self._workers = [running.get(id(p)) or _Worker(p, self.max_queued) for p in plugins]
+        self._workers = [running.get(id(p)) or _worker(p, self.max_queued) for p in plugins]
 
     def __bool__(self) -> bool:
         return bool(self._workers)

@@ -395,7 +395,10 @@ class VmcSender:
     """VMC out: sends one bundle per posed frame to ``host:port`` over UDP (a plugin: run it by a
     :class:`~orient2_core.host.plugins.PluginRunner`). A receiver that is not there costs nothing but the send;
     ``sent`` counts bundles handed to the socket, ``send_errors`` those the OS refused (e.g. ICMP port
-    unreachable reported on a later send)."""
+    unreachable reported on a later send, a full send buffer). ``inline``: the socket never blocks and a bundle is
+    made in tens of microseconds, so the runner sends it from the capture's thread, with no hand-off."""
+
+    inline = True
 
     def __init__(self, host: str = "127.0.0.1", port: int = DEFAULT_PORT) -> None:
         self.address = (host, int(port))
