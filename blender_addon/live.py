@@ -256,7 +256,10 @@ class LiveSession:
         """Start ``orient2 basestation --simulate N [--motion CLIP]`` (a subprocess serving a pty); with a clip,
         its subject holds the clip's first frame for ``hold_s`` before playing it. Returns the pty's path."""
         core_dir = str(Path(sys.modules["orient2_core"].__file__).resolve().parents[1])
-        env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [core_dir, os.environ.get("PYTHONPATH")]))}
+        env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [core_dir, os.environ.get("PYTHONPATH")])),
+               # its devices' many tiny spline solves: BLAS threads only fight Blender for the cores (start-up 6.3 s
+               # against 1.3 s single-threaded beside two busy processes on two cores; bench/README.md)
+               "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
         cmd = [sys.executable, "-m", "orient2_core.cli", "basestation", "--simulate", str(int(n_devices))]
         held = None
         if clip:
