@@ -248,6 +248,7 @@ class QueuedSource(abc.ABC):
     _callbacks: list[Callable[[Frame], None]]
     _error: LinkError | None
     _reader: threading.Thread
+    _closing: threading.Event
     _closed_text = "the capture source is closed"
 
     def add_callback(self, callback: Callable[[Frame], None]) -> None:
@@ -267,6 +268,13 @@ class QueuedSource(abc.ABC):
 
     def _idle_text(self, wait_s: float) -> str:
         return f"no frame for {wait_s:g} s"
+
+    def _check(self) -> None:
+        """Before a request or a capture step: raise the failure the reader met, or that the source is closed."""
+        if self._error is not None:
+            raise self._error
+        if self._closing.is_set():
+            raise LinkError(self._closed_text)
 
     def frames(self, seconds: float | None = None, *, timeout_s: float | None = None) -> Iterator[Frame]:
         """Frames from :attr:`queue` in order, for ``seconds`` of wall time (forever when None), then what is
@@ -566,19 +574,13 @@ class Network(QueuedSource):
 
     # ---------------------------------------------------------------------------------------------- commands
 
-    def _check_link(self) -> None:
-        if self._error is not None:
-            raise self._error
-        if self._closing.is_set():
-            raise LinkError("network is closed")
-
     def _next_seq(self) -> int:
         with self._seq_lock:
             self._seq = self._seq % 255 + 1  # 1..255: 0 is what an Ack of a packet without seq carries
             return self._seq
 
     def _send(self, payload: protocol.Payload, dst: int | None = None, seq: int | None = None) -> tuple[int, float]:
-        self._check_link()
+        self._check()
         seq = self._next_seq() if seq is None else seq
         data = protocol.encode_frame(protocol.Packet(payload, dst=dst, seq=seq))
         with self._write_lock:
@@ -609,7 +611,7 @@ class Network(QueuedSource):
                         return
                     errors = self._line_errors()
                 continue
-            self._check_link()
+            self._check()
             if packet.seq == seq:
                 yield packet, arrival_s
 
@@ -656,9 +658,9 @@ class Network(QueuedSource):
                 try:
                     packet, arrival_s = self._answers.get(timeout=min(max(next_s - now, 1e-3), 0.01))
                 except queue.Empty:
-                    self._check_link()
+                    self._check()
                     continue
-                self._check_link()
+                self._check()
                 fl = active.get(packet.seq)  # type: ignore[arg-type]
                 if fl is None:
                     continue  # an answer to an earlier try of a request already answered, or to nothing of ours
@@ -720,7 +722,7 @@ class Network(QueuedSource):
                     self.stale_capture_stopped = True
                     deadline = time.monotonic() + budget_s
                     break
-            self._check_link()
+            self._check()
         raise LinkError(f"basestation did not finish discovery within {budget_s:g} s")
 
     def get_config(self, device: int, key: str) -> int | float | str | bytes:

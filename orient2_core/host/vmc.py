@@ -825,12 +825,6 @@ class VmcSource(QueuedSource):
     def _idle_text(self, wait_s: float) -> str:
         return f"no VMC bundle on {self.url} for {wait_s:g} s (the sender stopped?)"
 
-    def _check(self) -> None:
-        if self._error is not None:
-            raise self._error
-        if self._closing.is_set():
-            raise LinkError("VMC source is closed")
-
     def close(self) -> None:
         if self._closing.is_set():
             return
