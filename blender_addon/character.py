@@ -52,6 +52,7 @@ RIGIFY_CONTROLS: tuple[tuple[str, str], ...] = (
 # (a split limb's second deform bone carries its whole twist: Rigify's first one takes only part of it)
 _RIGIFY_SWITCHES = ("upper_arm_parent.{S}", "thigh_parent.{S}")
 _SOLVER_PASSES = 3
+TAKE_WRITE_WAIT_S = 10.0  # how long reading a take just stopped waits for its journal to finish on disk
 
 
 def is_rigify(obj: bpy.types.Object) -> bool:
@@ -445,8 +446,10 @@ def attach(session, settings) -> list[str]:
     return []
 
 
-def read_take_for_character(path: str) -> tuple[Animation, NDArray[np.float64] | None]:
-    """A take baked on its actor skeleton (with its calibration stance), or a BVH/USD clip (its rest the stance)."""
+def read_take_or_clip(path: str) -> tuple[Animation, NDArray[np.float64] | None]:
+    """A take baked by the core on its actor skeleton (calibration, posing, resampling) with its calibration stance,
+    or a BVH/USD clip as it is (its rest the stance). A take just stopped is read once its journal has written
+    everything it was handed."""
     from pathlib import Path
 
     from orient2_core.body import take as core_take
@@ -454,7 +457,11 @@ def read_take_for_character(path: str) -> tuple[Animation, NDArray[np.float64] |
 
     if Path(path).suffix.lower() == core_take.SUFFIX:
         from orient2_core.body.bake import bake
+        from orient2_core.host.capture import wait_written
 
+        if not wait_written(path, TAKE_WRITE_WAIT_S):
+            raise AddonError(f"{Path(path).name} is still being written to disk after {TAKE_WRITE_WAIT_S:g} s "
+                             "(a slow or full disk?): try again in a moment")
         result = bake(core_take.read_take(path))
         return result.animation, result.calibrations[0].stance_rotations
     return exporters.read_animation(path), None
@@ -465,7 +472,7 @@ def bake_onto_character(context: bpy.types.Context, path: str, name: str) -> tup
     from . import operators
 
     settings = context.scene.orient2
-    anim, stance = read_take_for_character(path)
+    anim, stance = read_take_or_clip(path)
     ch = Character(settings.character, anim.skeleton, bone_map_of(settings), source_stance=stance)
     scene = context.scene
     operators._set_scene_rate(scene, anim.rate_hz)

@@ -161,16 +161,6 @@ def bake_into_rig(context: bpy.types.Context, obj: bpy.types.Object, anim, name:
     return act
 
 
-def _read_take_or_clip(path: str):
-    """A take journal baked by the core (calibration, posing, resampling), or a BVH/USD clip as it is."""
-    if Path(path).suffix.lower() == core_take.SUFFIX:
-        from orient2_core.body.bake import bake
-        from orient2_core.body.take import read_take
-
-        return bake(read_take(path)).animation
-    return exporters.read_animation(path)
-
-
 class ORIENT2_OT_import_take(_Reporting, _DropImporter, bpy.types.Operator):
     """Import a take journal: bake it onto the rig (or, with no rig, onto a new armature of the take's skeleton)
     as the Action the rig plays, and list it under Takes"""
@@ -186,7 +176,7 @@ class ORIENT2_OT_import_take(_Reporting, _DropImporter, bpy.types.Operator):
 
     def run(self, context: bpy.types.Context) -> str:
         path = Path(self.filepath)
-        anim = _read_take_or_clip(str(path))
+        anim = character.read_take_or_clip(str(path))[0]
         obj = _find_rig(context)
         if obj is None:
             obj = armature.build_armature(context, anim.skeleton, path.stem, self.scale)
@@ -216,7 +206,7 @@ class ORIENT2_OT_bake_file(_Reporting, ImportHelper, bpy.types.Operator):
 
     def run(self, context: bpy.types.Context) -> str:
         obj = _rig(context)
-        anim = _read_take_or_clip(self.filepath)
+        anim = character.read_take_or_clip(self.filepath)[0]
         act = bake_into_rig(context, obj, anim, Path(self.filepath).stem, push_to_nla=self.push_to_nla,
                             set_scene_rate=self.set_scene_rate)
         return f"baked {anim.n_frames} frames into Action {act.name!r}"
@@ -631,7 +621,7 @@ class ORIENT2_OT_bake_take(_Reporting, bpy.types.Operator):
             for w in warnings:
                 self.report({"WARNING"}, w)
             return f"baked {take.name} onto {settings.character.name} as Action {act.name!r}"
-        anim = _read_take_or_clip(take.filepath)
+        anim = character.read_take_or_clip(take.filepath)[0]
         act = bake_into_rig(context, _rig(context), anim, take.name, push_to_nla=self.push_to_nla,
                             set_scene_rate=self.set_scene_rate)
         return f"baked {anim.n_frames} frames into Action {act.name!r}"

@@ -104,6 +104,7 @@ def test_vmc_source_drives_the_rig_records_bakes_and_streams_vmc(tmp_path):
         (n_sent,) = sent.values()
         assert n_sent >= 150 and len(out) >= 0.95 * n_sent and all(not f.missing for f in out)
 
+        assert session.wait_closed()  # the take's journal has written its last frames
         take = read_take(take_path)
         assert take.n_frames >= 150 and len(take.calibrations) == 1 and take.skeleton.names == names
         core = bake(take).animation

@@ -19,7 +19,7 @@ from orient2_core.body.mapping import suggest_mapping
 from orient2_core.body.take import TakeWriter, _read_records, read_take
 from orient2_core.errors import OutputError
 from orient2_core.formats.bvh import read_bvh
-from orient2_core.host.capture import Capture, EndReason, Journal
+from orient2_core.host.capture import Capture, EndReason, Journal, wait_written
 from orient2_core.host.network import Frame
 from orient2_core.model import quat
 
@@ -221,6 +221,38 @@ def test_a_journal_that_falls_behind_writes_one_record_per_block_byte_for_byte(t
 
     assert frame_records("behind.o2take") == frame_records("one.o2take")
     assert len(frame_records("one.o2take")) == len(handed)
+
+
+def test_a_take_just_stopped_is_read_whole_once_wait_written_returns(tmp_path, monkeypatch):
+    """Stop returns at once with the last block still queued; a reader (Bake Take) waits for that take's journal,
+    and only for a take that ended: one still recording is read as far as it is written."""
+    ids = (2, 5, 9)
+    gate = threading.Event()
+    real_blocks = TakeWriter.append_network_blocks
+
+    def blocks(self, run):  # the real writer, held as a slow disk would hold it
+        gate.wait(10.0)
+        real_blocks(self, run)
+
+    monkeypatch.setattr(TakeWriter, "append_network_blocks", blocks)
+    capture = Capture(ids, RATE_HZ)
+    path = tmp_path / "slow.o2take"
+    capture.start_recording(path)
+    capture.feed(_frames(ids, 40))
+    other = Capture(ids, RATE_HZ)
+    other.start_recording(tmp_path / "still.o2take")  # recording, not ended: not waited for
+    other.feed(_frames(ids, 5))
+    t0 = time.monotonic()
+    assert wait_written(tmp_path / "still.o2take", 5.0) and time.monotonic() - t0 < 1.0
+    capture.stop()
+    assert not wait_written(path, 0.2)  # the writer is held: the take is not whole on disk yet
+    threading.Timer(0.3, gate.set).start()
+    assert wait_written(path, 5.0)
+    take = read_take(path)
+    assert take.n_frames == 40 and "capture_end" in take.marks
+    assert wait_written(tmp_path / "never recorded.o2take", 0.0)
+    other.stop()
+    assert other.wait(5.0)
 
 
 def test_a_take_that_cannot_be_written_ends_with_an_error_and_an_existing_one_is_refused(tmp_path, body):

@@ -131,14 +131,18 @@ run(lambda: session.counters.frames_in - start >= 64)
 assert bpy.ops.orient2.record() == {"FINISHED"}
 applied = session.counters.frames_applied
 assert bpy.ops.orient2.disconnect() == {"FINISHED"}
-take = read_take(take_path)
-assert take.n_frames >= 64, take.n_frames
 bpy.context.scene.render.fps = 64
+# at once, as a user may: Bake Take reads the take once its journal has written every frame recorded
 assert bpy.ops.orient2.bake_take(push_to_nla=False) == {"FINISHED"}
 rig = s.armature
-assert rig.animation_data.action is not None
+act = rig.animation_data.action
+assert act is not None
+take = read_take(take_path)
+assert take.n_frames >= 64, take.n_frames
 core = bake(take).animation
 assert core.n_frames >= 64
+start, end = act.frame_range
+assert round(end - start) + 1 == core.n_frames, (act.frame_range, core.n_frames)  # the whole take was baked
 leaked = sorted(m for m in sys.modules if m.split(".")[0] in ("scipy", "numba"))
 assert not leaked, leaked
 blender_addon.unregister()  # bpy 4.5 hangs at exit with the add-on still registered

@@ -180,6 +180,16 @@ def _close_at_exit() -> None:
         journal.wait(5.0)
 
 
+def wait_written(path: str | os.PathLike[str], timeout_s: float = 10.0) -> bool:
+    """Wait until every take of this process that ended on ``path`` is on disk: a take just stopped still has its
+    last frames, ``capture_end`` and link statistics queued for its journal's thread (a take still recording is
+    read as far as it is written). False on timeout."""
+    target = os.path.abspath(path)
+    end = time.monotonic() + timeout_s
+    return all(journal.wait(max(0.0, end - time.monotonic())) for journal in list(_OPEN_JOURNALS)
+               if journal.closing and os.path.abspath(journal.path) == target)
+
+
 class Journal:
     """A :class:`~orient2_core.body.take.TakeWriter` on a thread of its own: every call queues and returns at once;
     the thread opens the file, takes what is queued (a run of frame blocks is encoded together, one record per
@@ -288,6 +298,11 @@ class Journal:
         if not self._closed:
             self._closed = True
             self._put(None)
+
+    @property
+    def closing(self) -> bool:
+        """:meth:`close` was called (the thread may still be writing what was queued)."""
+        return self._closed
 
     @property
     def done(self) -> bool:
