@@ -214,6 +214,7 @@ class LiveSession:
         self.writer: RigPoser | None = None
         self.last_frame: Frame | None = None
         self.last_take: TakeSummary | None = None
+        self.heading_result: str | None = None  # what the last heading pose gave (or why it could not)
         self.simulator: subprocess.Popen | None = None
         self.sim_clip: Animation | None = None  # the built-in simulator's clip (its first frame is the stance)
         self._pending_rig: bpy.types.Object | None = None
@@ -348,12 +349,19 @@ class LiveSession:
 
     @property
     def calibration_state(self) -> str:
-        """"", or "countdown 2.4 s" / "hold still 0.7 s" while calibrating."""
-        state = None if self.capture is None else self.capture.stance_state()
+        """"", or "countdown 2.4 s" / "hold still 0.7 s" while calibrating (prefixed "heading pose: " for the
+        heading pose's window)."""
+        state = None if self.capture is None else self.capture.window_state()
         if state is None:
             return ""
-        kind, left = state
-        return f"countdown {left:.1f} s" if kind == "countdown" else f"hold still {left:.1f} s"
+        kind, phase, left = state
+        text = f"countdown {left:.1f} s" if phase == "countdown" else f"hold still {left:.1f} s"
+        return text if kind == "stance" else f"heading pose: {text}"
+
+    @property
+    def heading_pending(self) -> bool:
+        state = None if self.capture is None else self.capture.window_state()
+        return state is not None and state[0] == "heading"
 
     def _link_stats(self) -> dict:
         return {} if self.net is None else self.net.stats().as_dict()
@@ -383,6 +391,14 @@ class LiveSession:
         if self.capture is None or self.mapping is None:
             raise LinkError("no rig to calibrate: pick a rig with a mapping first")
         self.capture.begin_stance(window_s, countdown_s)
+
+    def heading_pose(self, countdown_s: float, window_s: float) -> None:
+        """After ``countdown_s``, estimate the heading from ``window_s`` of the heading pose (the engine's window:
+        every frame of it); the calibration it gives is stored on the rig, or the reason goes to the error line."""
+        if self.capture is None or self.mapping is None:
+            raise LinkError("no rig to calibrate: pick a rig with a mapping first")
+        self.heading_result = None
+        self.capture.begin_heading(window_s, countdown_s)
 
     def start_recording(self, path: Path) -> None:
         """Start a take at ``path`` and list it in the current scene at once."""
@@ -469,11 +485,13 @@ class LiveSession:
         return True
 
     def _on_event(self, event) -> None:
-        if event.kind == "calibrated":
+        if event.kind in ("calibrated", "heading"):
             _store_calibration(self.rig, event.calibration)
             self.error = None
-        elif event.kind == "calibration_failed":
+        elif event.kind in ("calibration_failed", "heading_failed"):
             self.error = event.text
+        if event.kind in ("heading", "heading_failed"):
+            self.heading_result = event.text
         elif event.kind == "take_ended":
             self.last_take = event.summary
             if event.summary.reason is EndReason.ERROR:

@@ -442,74 +442,6 @@ class ORIENT2_OT_calibrate(_Reporting, bpy.types.Operator):
         return f"stand in the rest pose: capturing in {self.countdown_s:g} s"
 
 
-class HeadingWindow:
-    """The heading pose's window of a live session (:class:`ORIENT2_OT_heading_pose`): after ``countdown_s`` on the
-    capture clock, the newest frames of ``window_s`` are gathered by :meth:`tick` (a timer, on the main thread);
-    then the session's calibration gets the heading they give (``bake.with_heading``), stored on the rig, or the
-    reason it could not goes to the session's error line. ``current`` is the one pending, if any."""
-
-    current: "HeadingWindow | None" = None
-
-    def __init__(self, session: live.LiveSession, countdown_s: float, window_s: float) -> None:
-        self.session, self.countdown_s, self.window_s = session, float(countdown_s), float(window_s)
-        self.start_s: float | None = None
-        self.frames: dict[int, object] = {}
-        self.result: str | None = None
-
-    def begin(self) -> None:
-        HeadingWindow.current = self
-        bpy.app.timers.register(self.tick, first_interval=0.0)
-
-    def state(self) -> str:
-        frame = self.session.capture.last_frame if self.session.capture is not None else None
-        if self.start_s is None or frame is None:
-            return f"heading pose: countdown {self.countdown_s:.1f} s"
-        left = self.start_s - float(frame.frame_time_s)
-        return f"heading pose: countdown {left:.1f} s" if left > 0 else \
-            f"heading pose: hold still {max(0.0, left + self.window_s):.1f} s"
-
-    def tick(self) -> float | None:
-        import numpy as np
-
-        from orient2_core.body.bake import with_heading
-        from orient2_core.errors import MappingError
-
-        session = self.session
-        frame = None if session.capture is None else session.capture.last_frame
-        if session.capture is None or session.status != "streaming":
-            return self._end("heading pose abandoned: not streaming")
-        if frame is None:
-            return 0.02
-        t = float(frame.frame_time_s)
-        if self.start_s is None:
-            self.start_s = t + self.countdown_s
-        if t < self.start_s:
-            return 0.02
-        if t <= self.start_s + self.window_s:
-            self.frames.setdefault(frame.number, frame.quat[session.columns].copy())
-            return 0.02
-        try:
-            q = np.array(list(self.frames.values()))
-            if q.shape[0] == 0:
-                raise MappingError("no frames arrived during the heading pose's window")
-            cal = with_heading(session.skeleton, session.calibration, np.nan_to_num(q), np.isnan(q[..., 0]))
-        except (MappingError, TypeError) as exc:
-            return self._end(f"heading pose not usable: {exc}")
-        session.capture.set_body(session.skeleton, session.mapping, cal)
-        live._store_calibration(session.rig, cal)
-        session.error = None
-        return self._end(f"heading {np.degrees(cal.heading_rad):.1f}° from {q.shape[0]} frames (fit residual "
-                         f"{cal.extra['heading_residual_deg']:.2f}°)", error=False)
-
-    def _end(self, text: str, error: bool = True) -> float | None:
-        self.result = text
-        if error:
-            self.session.error = text
-        if HeadingWindow.current is self:
-            HeadingWindow.current = None
-        return None
-
-
 class ORIENT2_OT_heading_pose(_Reporting, bpy.types.Operator):
     """After a countdown, hold the heading pose (both arms lowered 60° from the stance, the rest still): the
     subject's heading and every strap's yaw follow from it and the stance calibration"""
@@ -525,16 +457,14 @@ class ORIENT2_OT_heading_pose(_Reporting, bpy.types.Operator):
         if not (_poll_streaming(cls, context) and _poll_mapped_rig(cls, context)):
             return False
         session = live.current()
+        if session.heading_pending:
+            return _cannot(cls, "holding the heading pose now")
         if session.calibration is None or session.calibration_state:
             return _cannot(cls, "calibrate in the stance first")
-        if HeadingWindow.current is not None and HeadingWindow.current.session is session:
-            return _cannot(cls, "holding the heading pose now")
-        if session.recording:
-            return _cannot(cls, "recording: stop first (a take keeps the calibration it started with)")
         return True
 
     def run(self, context: bpy.types.Context) -> str:
-        HeadingWindow(_session(), self.countdown_s, self.window_s).begin()
+        _session().heading_pose(self.countdown_s, self.window_s)
         return f"lower both arms 60° and hold still: capturing in {self.countdown_s:g} s"
 
 

@@ -125,15 +125,13 @@ class ORIENT2_PT_capture(_Panel, bpy.types.Panel):
         layout.operator("orient2.use_rig", icon="ARMATURE_DATA")
         layout.operator("orient2.calibrate", icon="POSE_HLT")
         layout.operator("orient2.heading_pose", icon="ORIENTATION_VIEW")
-        from .operators import HeadingWindow
-
-        if HeadingWindow.current is not None and HeadingWindow.current.session is session:
-            layout.label(text=HeadingWindow.current.state(), icon="TIME")
         if session is not None and session.calibration_state:
             layout.label(text=session.calibration_state, icon="TIME")
         elif session is not None and session.calibration is not None:
             spread = max(session.calibration.spread_deg, default=0.0)
             layout.label(text=f"calibrated ({len(session.calibration.device_ids)} devices, spread ≤ {spread:.1f}°)")
+            if session.heading_result:
+                layout.label(text=session.heading_result)
         recording = session is not None and session.recording
         layout.operator("orient2.record", text="Stop" if recording else "Record",
                         icon="SNAP_FACE" if recording else "REC", depress=recording)

@@ -1,7 +1,8 @@
 """The add-on's Heading Pose step on the real bpy wheel: the built-in simulator's subject faces 40° east of north,
 holds the stance (calibrated assuming north), then lowers both arms; Heading Pose finds the bearing from that, so
-the arms are posed lowered about the body's own forward axis, as the subject did — not 40° off. The headless bpy
-module runs no event loop, so the test calls the timers (the live session's and the heading window's) itself."""
+the arms are posed lowered about the body's own forward axis, as the subject did — not 40° off — from every frame
+of the window, and a take recording meanwhile journals the window and the calibration. The headless bpy module
+runs no event loop, so the test calls the live session's timer itself."""
 
 from __future__ import annotations
 
@@ -20,9 +21,9 @@ from test_record_heading import CLIP, _subject  # noqa: E402
 
 import blender_addon  # noqa: E402
 from blender_addon import live  # noqa: E402
-from blender_addon.operators import HeadingWindow  # noqa: E402
 from orient2_core.body import stance  # noqa: E402
 from orient2_core.body.mapping import suggest_layout  # noqa: E402
+from orient2_core.body.take import read_take  # noqa: E402
 from orient2_core.model import quat  # noqa: E402
 from orient2_core.model.skeleton import Animation  # noqa: E402
 
@@ -30,14 +31,11 @@ RATE_HZ = 64.0
 FACING_DEG = 40.0
 
 
-def _run(until, timeout_s: float, heading: HeadingWindow | None = None) -> None:
+def _run(until, timeout_s: float) -> None:
     end = time.monotonic() + timeout_s
     while not until():
         assert time.monotonic() < end, "timed out"
-        interval = live._tick()
-        if heading is not None and heading.result is None:
-            heading.tick()
-        time.sleep(interval or 0.0)
+        time.sleep(live._tick() or 0.0)
 
 
 def _arm_error_deg(session, calibration, q) -> float:
@@ -61,6 +59,7 @@ def test_heading_pose_operator_finds_the_bearing_and_fixes_the_straps(tmp_path):
     blender_addon.register()
     try:
         settings = bpy.context.scene.orient2
+        settings.take_dir = str(tmp_path)
         bpy.ops.orient2.import_bvh(filepath=str(CLIP), scale=0.01, with_motion=False)
         assert bpy.ops.orient2.auto_map() == {"FINISHED"}
         assert not bpy.ops.orient2.heading_pose.poll()  # not streaming yet
@@ -79,12 +78,16 @@ def test_heading_pose_operator_finds_the_bearing_and_fixes_the_straps(tmp_path):
         stance_only = session.calibration
         _run(lambda: np.nanmin(session.capture.last_frame.sample_time_s) > hold_s + 1.6, 10.0)  # the arms are down
         assert bpy.ops.orient2.heading_pose.poll()
+        assert bpy.ops.orient2.record() == {"FINISHED"}
+        take_path = session.take_path
         assert bpy.ops.orient2.heading_pose(countdown_s=0.1, window_s=0.5) == {"FINISHED"}
-        heading = HeadingWindow.current
-        assert heading is not None and not bpy.ops.orient2.heading_pose.poll()  # one at a time
-        _run(lambda: heading.result is not None, 10.0, heading)
-        assert HeadingWindow.current is None
-        assert heading.result.startswith("heading"), heading.result
+        assert not bpy.ops.orient2.heading_pose.poll()  # one at a time
+        assert session.calibration_state.startswith("heading pose: ")
+        _run(lambda: session.heading_result is not None, 10.0)
+        assert session.heading_result.startswith("heading"), session.heading_result
+        n_frames = int(session.heading_result.split(" from ")[1].split()[0])
+        assert n_frames >= 0.5 * RATE_HZ - 2  # every frame of the window, not one per timer tick
+        assert bpy.ops.orient2.record() == {"FINISHED"}
         cal = session.calibration
         assert cal is not stance_only and math.degrees(cal.heading_rad) == pytest.approx(FACING_DEG, abs=2.0)
         assert cal.extra["heading_residual_deg"] < 2.0
@@ -95,5 +98,9 @@ def test_heading_pose_operator_finds_the_bearing_and_fixes_the_straps(tmp_path):
         assert _arm_error_deg(session, stance_only, q) > 10.0  # the stance alone: lowered about an axis 40° off
         bpy.ops.orient2.disconnect()
         assert session.wait_closed()
+        take = read_take(take_path)
+        start, end = take.marks["heading_start"], take.marks["heading_end"]
+        assert 0.5 - 2 / RATE_HZ <= end - start <= 0.5 and len(take.calibrations) == 2  # the stance's, then this
+        assert take.calibrations[-1].heading_rad == pytest.approx(cal.heading_rad)
     finally:
         blender_addon.unregister()

@@ -17,7 +17,7 @@ import pytest
 from orient2_core.body import stance
 from orient2_core.body.mapping import suggest_mapping
 from orient2_core.body.take import TakeWriter, _read_records, read_take
-from orient2_core.errors import OutputError
+from orient2_core.errors import MappingError, OutputError
 from orient2_core.formats.bvh import read_bvh
 from orient2_core.host.capture import Capture, EndReason, Journal, wait_written
 from orient2_core.host.network import Frame
@@ -65,10 +65,12 @@ def test_stance_window_after_a_countdown_calibrates_and_starts_the_capture_after
     capture.begin_stance(0.5, countdown_s=0.25)
     capture.start_recording(tmp_path / "a.o2take")
     events = capture.feed(frames[:10])
-    assert events == [] and capture.stance_state()[0] == "countdown"
-    assert capture.stance_state()[1] == pytest.approx(0.25 - 9 / RATE_HZ)
+    assert events == [] and capture.window_state()[:2] == ("stance", "countdown") and capture.calibrating
+    assert capture.window_state()[2] == pytest.approx(0.25 - 9 / RATE_HZ)
+    with pytest.raises(MappingError, match="calibrate in the stance first"):
+        capture.begin_heading(0.5)  # the heading pose is judged against a stance calibration
     events = capture.feed(frames[10:48])
-    assert _kinds(events) == ["stance_started"] and capture.stance_state()[0] == "hold"
+    assert _kinds(events) == ["stance_started"] and capture.window_state()[:2] == ("stance", "hold")
     events = capture.feed(frames[48:49])  # t = 0.75: the window's last frame
     assert events == [] and capture.calibration is None
     events = capture.feed(frames[49:])  # the first frame past the window closes it

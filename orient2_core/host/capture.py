@@ -5,7 +5,9 @@
 :meth:`~Capture.begin_stance`, :meth:`~Capture.start_recording`, :meth:`~Capture.stop`. It owns
 
 - the **stance window** (after an optional countdown, on the take's clock) and the stance calibration
-  (:func:`orient2_core.body.stance.calibrate`) with its quality figures;
+  (:func:`orient2_core.body.stance.calibrate`) with its quality figures; the **heading pose's window** after it
+  (:meth:`~Capture.begin_heading`: the subject's heading and every strap's yaw, :func:`~orient2_core.body.bake.
+  with_heading`), marked ``heading_start``/``heading_end`` in a take with the calibration it gives;
 - the **take** (:class:`Journal`: a :class:`~orient2_core.body.take.TakeWriter` on a writer thread), its marks
   (``stance_start``/``stance_end`` around a stance window, ``capture_start``/``capture_end``), its calibrations and
   the link statistics written when it ends, with the :class:`EndReason`;
@@ -17,7 +19,8 @@
 It never blocks and never touches a file itself: journal writes and fsyncs run on the journal's thread, so a
 UI thread (Blender's) can drive it. Times are on the take's clock (``Frame.frame_time_s``).
 
-Rules: a stance window collects the frames with ``start <= t <= end`` and closes at the first frame past its end.
+Rules: a window (stance or heading pose) collects the frames with ``start <= t <= end`` and closes at the first
+frame past its end; one is pending at a time.
 A take started while a stance window is pending or open marks ``capture_start`` when it closes (at
 ``capture_start_s`` if given, else at that first frame after it), so its stance is left out of the bake; otherwise
 at ``capture_start_s`` or the newest frame fed (the instant Record was pressed; the first frame if none yet).
@@ -78,8 +81,9 @@ class EndReason(enum.StrEnum):
 @dataclass(frozen=True)
 class Event:
     """Something that happened during :meth:`Capture.feed` (or a call): ``kind`` is one of ``"stance_started"``,
-    ``"calibrated"`` (``calibration`` set), ``"calibration_failed"``, ``"capture_started"``, ``"take_ended"``
-    (``summary`` set); ``time_s`` on the take's clock; ``text`` a line for a person."""
+    ``"calibrated"`` (``calibration`` set), ``"calibration_failed"``, ``"heading_started"``, ``"heading"``
+    (``calibration`` set), ``"heading_failed"``, ``"capture_started"``, ``"take_ended"`` (``summary`` set);
+    ``time_s`` on the take's clock; ``text`` a line for a person."""
 
     kind: str
     time_s: float
@@ -318,7 +322,10 @@ class Journal:
 
 
 @dataclass
-class _Stance:
+class _Window:
+    """A pending stance or heading-pose window and the frames it has gathered."""
+
+    kind: str  # "stance" | "heading"
     window_s: float
     countdown_s: float
     end_by_s: float | None
@@ -375,7 +382,7 @@ class Capture:
         self.calibration: Calibration | None = None
         self._columns = np.zeros(0, np.int64)
         self._poser: Poser | None = None
-        self._stance: _Stance | None = None
+        self._window: _Window | None = None
         self._take: _Take | None = None
         self._events: list[Event] = []
         self._journals: list[Journal] = []
@@ -393,7 +400,7 @@ class Capture:
             raise LinkError(f"mapped device(s) {absent} are not in this capture ({list(self.device_ids)})")
         self.skeleton, self.mapping = skeleton, mapping
         self._columns = np.array([self.device_ids.index(d) for d in mapping.device_ids], np.int64)
-        self._stance = None  # a pending window was for the old body
+        self._window = None  # a pending window was for the old body
         if self._take is not None:
             self._take.after_stance = False
         self._set_calibration(calibration)
@@ -426,19 +433,21 @@ class Capture:
 
     @property
     def calibrating(self) -> bool:
-        return self._stance is not None
+        """A stance window is pending."""
+        return self._window is not None and self._window.kind == "stance"
 
-    def stance_state(self) -> tuple[str, float] | None:
-        """None, or ("countdown" | "hold", seconds left) on the take's clock while a stance window is pending."""
-        s = self._stance
+    def window_state(self) -> tuple[str, str, float] | None:
+        """None, or (``"stance"`` | ``"heading"``, ``"countdown"`` | ``"hold"``, seconds left on the take's clock)
+        while a window is pending."""
+        s = self._window
         if s is None:
             return None
         now = self.last_time_s
         if s.start_s is None or now is None:
-            return ("countdown", s.countdown_s) if s.countdown_s > 0 else ("hold", s.window_s)
+            return (s.kind, "countdown", s.countdown_s) if s.countdown_s > 0 else (s.kind, "hold", s.window_s)
         if now < s.start_s:
-            return "countdown", s.start_s - now
-        return "hold", max(0.0, s.end_s - now)
+            return s.kind, "countdown", s.start_s - now
+        return s.kind, "hold", max(0.0, s.end_s - now)
 
     # ---------------------------------------------------------------------------------------------- commands
 
@@ -450,7 +459,20 @@ class Capture:
         if not window_s > 0 or countdown_s < 0:
             raise MappingError(f"a stance window needs a positive length and no negative countdown, got "
                                f"{window_s} s after {countdown_s} s")
-        self._stance = _Stance(float(window_s), float(countdown_s), end_by_s)
+        self._window = _Window("stance", float(window_s), float(countdown_s), end_by_s)
+
+    def begin_heading(self, window_s: float, countdown_s: float = 0.0) -> None:
+        """Estimate the subject's heading and every strap's yaw from the frames of a ``window_s`` window starting
+        ``countdown_s`` after the next frame, the subject holding the heading pose
+        (:func:`~orient2_core.body.stance.second_stance`: the stance with both arms lowered 60°), and the current
+        stance calibration. Events ``heading`` (the new calibration) or ``heading_failed`` (why; the calibration
+        stays). Replaces a pending heading window; refused while calibrating or uncalibrated."""
+        if self.calibration is None or self.calibrating:
+            raise MappingError("calibrate in the stance first: the heading pose is judged against it")
+        if not window_s > 0 or countdown_s < 0:
+            raise MappingError(f"a heading window needs a positive length and no negative countdown, got "
+                               f"{window_s} s after {countdown_s} s")
+        self._window = _Window("heading", float(window_s), float(countdown_s), None)
 
     def start_recording(self, path: str | os.PathLike[str], *, seconds: float | None = None,
                         capture_start_s: float | None = None, meta: dict | None = None,
@@ -466,7 +488,7 @@ class Capture:
                           meta=meta, overwrite=overwrite)
         self._journals = [j for j in self._journals if not j.done] + [journal]
         take = self._take = _Take(journal, seconds, capture_start_s, LinkCounters(len(self.device_ids)),
-                                  after_stance=self._stance is not None)
+                                  after_stance=self.calibrating)
         if self.calibration is not None:
             journal.add_calibration(self.calibration)
             take.calibration = self.calibration
@@ -514,7 +536,7 @@ class Capture:
     def close(self, reason: EndReason = EndReason.STOP, link_stats: dict | None = None) -> TakeSummary | None:
         """End the take (:meth:`stop`), drop a pending stance window and close the plugins."""
         summary = self.stop(reason, link_stats)
-        self._stance = None
+        self._window = None
         self.plugins.close()
         return summary
 
@@ -549,8 +571,8 @@ class Capture:
             present = frame.present
             self.counters.add(frame, present)
             self.last_time_s, self.last_frame = t, frame
-            if self._stance is not None:
-                self._stance_frame(frame, t)
+            if self._window is not None:
+                self._window_frame(frame, t)
             take = self._take
             if take is not None:
                 if take.capture_t0 is None and not take.after_stance:
@@ -597,31 +619,53 @@ class Capture:
         take.journal.mark("capture_start", take.capture_t0)
         self._emit("capture_started", f"recording {take.journal.path.name}")
 
-    def _stance_frame(self, frame: Frame, t: float) -> None:
-        s = self._stance
+    def _window_frame(self, frame: Frame, t: float) -> None:
+        s = self._window
+        pose = "stance pose" if s.kind == "stance" else "heading pose (both arms lowered 60 deg)"
         if s.start_s is None:
             s.start_s = t + s.countdown_s
             s.end_s = s.start_s + s.window_s if s.end_by_s is None else min(s.start_s + s.window_s, s.end_by_s)
             if s.countdown_s == 0:
-                self._emit("stance_started", f"stand still in the stance pose for {s.end_s - s.start_s:g} s")
+                self._emit(f"{s.kind}_started", f"stand still in the {pose} for {s.end_s - s.start_s:g} s")
         if t > s.end_s:
-            self._end_stance(s, t)
+            self._window = None
+            (self._end_stance if s.kind == "stance" else self._end_heading)(s, t)
             return
         if t < s.start_s:
             return
         if s.first_s is None:
             s.first_s = t
             if s.countdown_s > 0:
-                self._emit("stance_started", f"stand still in the stance pose for {s.end_s - t:.1f} s")
+                self._emit(f"{s.kind}_started", f"stand still in the {pose} for {s.end_s - t:.1f} s")
         s.last_s = t
         q = frame.quat[self._columns]
         s.q.append(q)
         s.missing.append(np.isnan(q[:, 0]))
-        if self._take is not None:
+        if self._take is not None and s.kind == "stance":
             self._take.stance_frames += 1
 
-    def _end_stance(self, s: _Stance, t: float) -> None:
-        self._stance = None
+    def _end_heading(self, s: _Window, t: float) -> None:
+        from orient2_core.body.bake import with_heading  # once per heading pose: the engine's import stays light
+
+        try:
+            if not s.q:
+                raise MappingError("no frame arrived during the heading pose's window")
+            q = np.array(s.q)
+            result = with_heading(self.skeleton, self.calibration, np.nan_to_num(q), np.array(s.missing))
+        except Orient2Error as exc:
+            self._emit("heading_failed", f"heading pose not usable: {exc}")
+            return
+        self._set_calibration(result)
+        take = self._take
+        if take is not None:
+            take.journal.mark("heading_start", s.first_s)
+            take.journal.mark("heading_end", s.last_s)
+            take.journal.add_calibration(result)
+            take.calibration = result
+        self._emit("heading", f"heading {np.degrees(result.heading_rad):.1f} deg from {len(s.q)} frames (fit residual "
+                   f"{result.extra['heading_residual_deg']:.2f} deg)", calibration=result)
+
+    def _end_stance(self, s: _Window, t: float) -> None:
         take = self._take
         try:
             if not s.q:
@@ -778,9 +822,11 @@ def _stop_network(net: CaptureSource) -> dict:
 
 def _show_status(status: StatusLine, capture: Capture, capturing_since: tuple[float, int] | None) -> None:
     c = capture.counters
-    state = capture.stance_state()
+    state = capture.window_state()
     if state is not None:
-        status.show(f"stance: hold still {state[1]:4.1f} s  frames {c.frames}  loss {c.loss_fraction:.1%}")
+        kind, phase, left = state
+        what = "hold still" if phase == "hold" else "countdown"
+        status.show(f"{kind}: {what} {left:4.1f} s  frames {c.frames}  loss {c.loss_fraction:.1%}")
     elif capturing_since is not None:
         wall0, frames0 = capturing_since
         status.show(f"recording: {c.frames - frames0} frames  loss {c.loss_fraction:.2%}  "
