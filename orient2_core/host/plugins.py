@@ -70,7 +70,32 @@ class FramePlugin(Protocol):
     def close(self) -> None: ...
 
 
-class _Worker:
+class _Handler:
+    """What both ways of running a plugin share: count what it handled; its first exception switches it off (kept
+    in :attr:`error`) and never reaches the capture."""
+
+    def __init__(self, plugin: FramePlugin) -> None:
+        self.plugin = plugin
+        self.handled = 0
+        self.error: str | None = None
+
+    def _handle(self, item: PosedFrame) -> None:
+        if self.error is not None:
+            return
+        try:
+            self.plugin.handle(item)
+            self.handled += 1
+        except Exception as exc:  # a plugin's failure must never reach the capture
+            self.error = f"{type(exc).__name__}: {exc}"
+
+    def _close_plugin(self) -> None:
+        try:
+            self.plugin.close()
+        except Exception as exc:
+            self.error = self.error or f"{type(exc).__name__}: {exc}"
+
+
+class _Worker(_Handler):
     """One plugin on its own thread behind its own bounded queue (a slow plugin never delays another).
 
     The queue is a ``deque`` whose ``maxlen`` drops the oldest frame, and the thread sleeps on a bare lock the
@@ -78,9 +103,7 @@ class _Worker:
     Python-level locking on the capture's path or on the plugin's way to its frame."""
 
     def __init__(self, plugin: FramePlugin, max_queued: int) -> None:
-        self.plugin = plugin
-        self.handled = 0
-        self.error: str | None = None
+        super().__init__(plugin)
         self._items: deque[object] = deque(maxlen=max(1, int(max_queued)))
         self._put = 0  # frames submitted (the submitter's count) and taken (the thread's): the rest were dropped
         self._taken = 0
@@ -112,13 +135,7 @@ class _Worker:
             while items:
                 item = items.popleft()
                 self._taken += 1
-                if self.error is not None:
-                    continue
-                try:
-                    self.plugin.handle(item)  # type: ignore[arg-type]
-                    self.handled += 1
-                except Exception as exc:  # a plugin's failure must never reach the capture
-                    self.error = f"{type(exc).__name__}: {exc}"
+                self._handle(item)  # type: ignore[arg-type]
             if self._closing:
                 return
 
@@ -127,37 +144,20 @@ class _Worker:
         self._closing = True
         self._signal()
         self._thread.join(timeout=timeout_s)
-        try:
-            self.plugin.close()
-        except Exception as exc:
-            self.error = self.error or f"{type(exc).__name__}: {exc}"
+        self._close_plugin()
 
 
-class _Inline:
+class _Inline(_Handler):
     """An ``inline`` plugin, called on the submitter's thread: nothing is queued, so nothing is dropped here (the
     plugin counts what it could not send); an exception switches it off as on a thread of its own."""
 
     dropped = 0
 
-    def __init__(self, plugin: FramePlugin) -> None:
-        self.plugin = plugin
-        self.handled = 0
-        self.error: str | None = None
-
     def put(self, item: PosedFrame) -> None:
-        if self.error is not None:
-            return
-        try:
-            self.plugin.handle(item)
-            self.handled += 1
-        except Exception as exc:  # a plugin's failure must never reach the capture
-            self.error = f"{type(exc).__name__}: {exc}"
+        self._handle(item)
 
     def close(self, timeout_s: float) -> None:
-        try:
-            self.plugin.close()
-        except Exception as exc:
-            self.error = self.error or f"{type(exc).__name__}: {exc}"
+        self._close_plugin()
 
 
 def _worker(plugin: FramePlugin, max_queued: int) -> _Worker | _Inline:
