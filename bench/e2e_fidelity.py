@@ -11,6 +11,9 @@ calibration and bake:
 - **accel/mag only**: each sample's TRIAD orientation (down from the accelerometer, north from the magnetometer),
   no gyro.
 
+(Both baked with ``tilt=False``: no low-passed accelerometer leans them.) Row **ours − tilt removal**: the same take
+baked with ``tilt=False``, i.e. without ``body.tilt`` taking the devices' acceleration lean off the body.
+
 Metrics (``simulation.fidelity``): rotation = angle between baked and source world orientation of the mapped
 segments (degrees, every frame and segment; mean and p95), raw and on **plausible samples** (a segment's samples
 farther than 2 s from a source frame where it turns faster than 2000 °/s: optical-mocap glitches no body-worn
@@ -254,6 +257,7 @@ def run_clip(path: Path, loss: float, seed: int, workdir: Path) -> dict:
     chain = read_take(take_path)
     clip, rate = cap.clip, cap.clip.rate_hz
     baked = bake(chain, fps=rate, reference=False).animation
+    untilted = bake(chain, fps=rate, reference=False, tilt=False).animation  # before the acceleration-tilt removal
     anchored = bake(chain, fps=rate)  # with the simulated tracker's reference point fused (its capture stamps)
     chain.position_capture_s.clear()
     estimated = bake(chain, fps=rate)  # the same stream without stamps: its latency estimated from the data
@@ -272,6 +276,10 @@ def run_clip(path: Path, loss: float, seed: int, workdir: Path) -> dict:
     plausible = fidelity(clip, baked, cap.mapping, keep).as_dict() if keep.any() else rows["ours"]
     if not keep.all() and keep.any():
         rows["ours, plausible samples"] = plausible
+    rows["ours − tilt removal"] = {**fidelity(clip, untilted, cap.mapping).as_dict(),
+                                   **motion_metrics(clip, untilted, soles, steps, torso)}
+    if not keep.all() and keep.any():
+        rows["− tilt, plausible"] = fidelity(clip, untilted, cap.mapping, keep).as_dict()
     rows["ours + reference point"] = {**fidelity(clip, anchored.animation, cap.mapping).as_dict(),
                                       **motion_metrics(clip, anchored.animation, soles, steps, torso)}
     rows["+ reference, unstamped"] = {**fidelity(clip, estimated.animation, cap.mapping).as_dict(),
@@ -282,7 +290,7 @@ def run_clip(path: Path, loss: float, seed: int, workdir: Path) -> dict:
     for method in ("gyro only", "accel/mag only"):
         take = baseline_take(raws, cap, chain, method)
         cal = stance_calibration(take, clip.skeleton, cap.mapping, stance=stance)
-        anim = bake(take, fps=rate, calibration=cal).animation
+        anim = bake(take, fps=rate, calibration=cal, tilt=False).animation  # no low-passed accelerometer here
         rows[method] = {**fidelity(clip, anim, cap.mapping).as_dict(), **motion_metrics(clip, anim, soles, steps,
                                                                                          torso)}
     ours = rows["ours"]
@@ -365,7 +373,7 @@ def main(argv: list[str] | None = None) -> int:
                           f"{m['path_end_pct']:4.1f}% {m['skate_cm_per_step']:5.2f} cm "
                           f"{m['floor_penetration_cm']:4.1f} cm {m['torso_mean_deg']:6.2f}°"
                           if "path_mean_cm" in m else f"{'':>70}")
-                name = f"{name} ({r['plausible_fraction']:.0%})" if name.endswith("plausible samples") else name
+                name = f"{name} ({r['plausible_fraction']:.0%})" if "plausible" in name else name
                 print(f"{label:<26} {name:<24} {m['rot_mean_deg']:7.2f}° {m['rot_p95_deg']:7.2f}° "
                       f"{m['pos_mean_cm']:5.2f} cm {motion} {ratio:6.1f}x")
             missed = [k for k, ok in r["goals"].items() if not ok]

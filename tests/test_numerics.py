@@ -7,7 +7,8 @@ import pytest
 from scipy.interpolate import CubicSpline as ScipyCubicSpline
 from scipy.linalg import solve_banded, sqrtm
 from scipy.optimize import least_squares as scipy_least_squares
-from scipy.signal import butter
+from scipy.signal import butter, sosfilt_zi
+from scipy.signal import sosfilt as scipy_sosfilt
 from scipy.signal import sosfiltfilt as scipy_sosfiltfilt
 from scipy.spatial.transform import Rotation
 from scipy.spatial.transform import RotationSpline as ScipyRotationSpline
@@ -69,6 +70,10 @@ def test_butterworth_filtfilt_is_scipys(cutoff_hz: float, rate_hz: float, order:
                                atol=1e-9 * np.abs(x).max())
     with pytest.raises(ValueError):
         numerics.butter_lowpass_sos(4, rate_hz, rate_hz)
+    # causal, from steady state at the first sample: scipy's sosfilt started at sosfilt_zi × x[0]
+    zi = sosfilt_zi(sos)[:, :, None] * x[0]
+    np.testing.assert_allclose(numerics.sosfilt_from_rest(sos, x), scipy_sosfilt(sos, x, axis=0, zi=zi)[0],
+                               atol=1e-9 * np.abs(x).max())
 
 
 def test_block_tridiagonal_solve_matches_a_banded_solve() -> None:

@@ -152,8 +152,10 @@ def test_an_external_reference_point_is_journalled_and_anchors_the_path(skeleton
     np.testing.assert_allclose(take.position_capture_s["Hips"], times - 0.08)
     take.position_capture_s.clear()  # an unstamped stream: the latency is estimated from the data
     estimated = bake(take, fps=clip.rate_hz)
-    assert not estimated.reference.stamped and abs(estimated.reference.lag_s - 0.08) < 0.04
-    assert path_error(cap.clip, estimated.animation).mean_cm < 0.5 * inertial.mean_cm
+    # (the estimate is poor on a jump, whose flights the inertial path misses: 30 ms here, 55 ms before bake took the
+    # acceleration tilt off the body and so changed the inertial point's fast wiggles; bench/README.md)
+    assert not estimated.reference.stamped and abs(estimated.reference.lag_s - 0.08) < 0.06
+    assert path_error(cap.clip, estimated.animation).mean_cm < min(2.0, 0.5 * inertial.mean_cm)
     assert path_error(cap.clip, bake(take, fps=clip.rate_hz, root_motion=False).animation).mean_cm > 20  # no root
     # the record: appended to a closed take, blocks of a point concatenate; bad samples refused in one line
     with TakeWriter.reopen(take_path) as w:

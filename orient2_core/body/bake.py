@@ -21,6 +21,12 @@ holding an external position stream for a body point (a ``position`` record, e.g
 root's horizontal path to it (``reference``, on by default; :func:`orient2_core.body.root_motion.fuse_reference`:
 the stream's latency estimated, its noise averaged, dropouts bridged), the fit in :attr:`Bake.reference`.
 
+Acceleration tilt (``tilt``, with root motion): the lean a change of the body's velocity leaves in every device's
+estimate (its filter low-passes the accelerometer) is predicted from the root's path and taken off the body
+(:mod:`orient2_core.body.tilt`), and root motion runs again. By default only for takes whose ``meta`` says the devices
+ran the default on-board filter (``"device_filter": "ours"``, as the simulator journals): on other orientations it
+would add the lean it removes.
+
 Stay aligned (``align``, off by default): the body-model heading correction of
 :class:`orient2_core.body.align.StayAligned` (the knees' hinge constraint) is run over the resampled device
 orientations before posing, causally in output-time order, one filter per calibration; the corrections applied are
@@ -50,6 +56,7 @@ from orient2_core.body.root_motion import (
 )
 from orient2_core.body.stance import Calibration, calibrate, estimate_heading, pose, second_stance, stance_pose
 from orient2_core.body.take import Take, TakeWriter, read_take
+from orient2_core.body.tilt import TILT_FILTER, remove_acceleration_tilt
 from orient2_core.errors import MappingError, TakeError
 from orient2_core.formats.exporters import check_suffix, write_animation
 from orient2_core.model import frames, quat
@@ -257,14 +264,16 @@ def bake(take: Take, *, fps: float | None = None, times_s: ArrayLike | None = No
          mapping: Mapping | None = None, calibration: Calibration | None = None, recalibrate: bool = False,
          stance: tuple | None = None, heading_rad: float | None = None, max_gap_s: float | None = None,
          root_motion: bool | RootMotionParams = True, reference: bool = True,
-         align: bool | AlignParams = False) -> Bake:
+         align: bool | AlignParams = False, tilt: bool | None = None) -> Bake:
     """Bake ``take`` into an animation (see the module docstring). ``mapping`` or ``recalibrate`` re-calibrate from
     the take's stance window (with the take's mapping, else the suggested 15-device layout, when no mapping),
     against ``stance`` (:func:`orient2_core.body.stance.stance_pose`) and ``heading_rad``; both default to those of the
     take's first calibration (the same subject in the same stance), else the rest pose and 0 (facing north).
     ``root_motion``: True (default thresholds), :class:`RootMotionParams`, or False (the root stays put).
     ``reference``: fuse the take's external position stream (a tracked body point), if it holds one.
-    ``align``: True (default constants) or :class:`AlignParams` runs the stay-aligned heading correction."""
+    ``align``: True (default constants) or :class:`AlignParams` runs the stay-aligned heading correction.
+    ``tilt``: with root motion, take the devices' filters' acceleration lean off the body (:mod:`.tilt`); None
+    (default): when the take says its devices ran the default on-board filter (``meta["device_filter"]``)."""
     skeleton = skeleton or take.skeleton
     if skeleton is None:
         raise TakeError("the take holds no skeleton; give one", path=take.path)
@@ -319,6 +328,13 @@ def bake(take: Take, *, fps: float | None = None, times_s: ArrayLike | None = No
                 rotations[a:b, flip] *= -1.0
         lo = hi
     contacts = _root_motion(skeleton, calibrations[0], rotations, translations, rate, root_motion)
+    if tilt is None:
+        tilt = take.meta.get("device_filter") == TILT_FILTER
+    if tilt and contacts is not None:  # the path's accelerations lean every estimate: take that off, pin again
+        params = root_motion if isinstance(root_motion, RootMotionParams) else RootMotionParams()
+        remove_acceleration_tilt(rotations, translations, rate, params.unit_m(skeleton),
+                                 gravity_m_s2=params.gravity_m_s2)
+        contacts = _root_motion(skeleton, calibrations[0], rotations, translations, rate, root_motion)
     fit = None
     if reference and take.positions and contacts is not None:
         fit = _fuse_reference(take, skeleton, calibrations[0], rotations, translations, t_out, root_motion,

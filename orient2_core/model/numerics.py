@@ -3,8 +3,9 @@ runs everything the add-on uses.
 
 Each follows the textbook (or scipy's) algorithm and is checked against scipy in ``tests/test_numerics.py``:
 :class:`CubicSpline` (not-a-knot, scipy's default), :class:`RotationSpline` (scipy's C² rotation spline: a cubic in
-the rotation vector relative to each knot, angular rate and acceleration continuous), :func:`butter_lowpass_sos`
-and :func:`sosfiltfilt` (zero-phase Butterworth low-pass, odd padding as scipy), :func:`least_squares`
+the rotation vector relative to each knot, angular rate and acceleration continuous), :func:`butter_lowpass_sos`,
+:func:`sosfiltfilt` (zero-phase Butterworth low-pass, odd padding as scipy) and :func:`sosfilt_from_rest` (causal,
+scipy's ``sosfilt`` from ``sosfilt_zi`` steady state), :func:`least_squares`
 (Levenberg–Marquardt, numerical Jacobian), :func:`sqrtm_spd` and :func:`trapezoid`.
 """
 
@@ -26,6 +27,7 @@ __all__ = [
     "butter_lowpass_sos",
     "least_squares",
     "solve_block_tridiagonal",
+    "sosfilt_from_rest",
     "sosfiltfilt",
     "sqrtm_spd",
     "trapezoid",
@@ -348,7 +350,7 @@ class RotationSpline:
         return q, np.einsum("ijk,ik->ij", _rotvec_dot_to_rate(rv), _ppoly_eval(self.times_s, self.coeffs, t, 1, i))
 
 
-# --- zero-phase Butterworth ---------------------------------------------------------------------------------------
+# --- Butterworth low-pass: causal and zero-phase --------------------------------------------------------------------
 
 def butter_lowpass_sos(order: int, cutoff_hz: float, rate_hz: float) -> Array:
     """A digital Butterworth low-pass (bilinear transform, pre-warped cut-off) as second-order sections (n, 6)
@@ -406,6 +408,18 @@ def _sos_step_state(sos: Array) -> Array:
         zi[s] = scale * np.linalg.solve(i_minus_a, np.array([b1 - a1 * b0, b2 - a2 * b0]))
         scale *= (b0 + b1 + b2) / (1.0 + a1 + a2)
     return zi
+
+
+def sosfilt_from_rest(sos: Array, x: ArrayLike) -> Array:
+    """Causal filtering along axis 0 through ``sos``, started at steady state for the first sample (as if ``x``
+    had held its first value forever before)."""
+    x = np.asarray(x, dtype=np.float64)
+    shape = x.shape
+    flat = np.ascontiguousarray(x.reshape(shape[0], -1))
+    if shape[0] == 0:
+        return x.copy()
+    y = _sosfilt()(sos, flat, _sos_step_state(sos)[:, :, None] * flat[0])
+    return y.reshape(shape)
 
 
 def sosfiltfilt(sos: Array, x: ArrayLike, padlen: int) -> Array:

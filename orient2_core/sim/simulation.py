@@ -102,6 +102,13 @@ def _with_heading_pose(anim: Animation, hold_s: float, heading_s: float,
             (t_b + 0.2, t_b + n_b / rate - 0.2))
 
 
+def _device_filter(devices: Sequence[Device]) -> str | None:
+    """The on-board filter preset all the devices run (journalled: bake's acceleration-tilt removal models it), or
+    None when they differ."""
+    presets = {d.config.filter_preset for d in devices}
+    return presets.pop() if len(presets) == 1 else None
+
+
 def _device_clock_offset_s(frame: Frame) -> float:
     """Device clock minus capture clock, from one frame (the simulated devices' clocks start at 0 together and
     drift by at most 40 ppm; a device samples when it hears the sync, a sync airtime after the frame start)."""
@@ -174,7 +181,7 @@ def simulate_take(clip: str | os.PathLike[str] | Animation, out: str | os.PathLi
                                  capture_start=lambda f: clip_start_s - _device_clock_offset_s(f), timeout_s=10.0,
                                  status=status, say=prompt, overwrite=overwrite,
                                  meta={"simulated_clip": str(clip) if not isinstance(clip, Animation) else None,
-                                       "loss": loss, "seed": seed})
+                                       "loss": loss, "seed": seed, "device_filter": _device_filter(devices)})
             finally:
                 capture.close()
     finally:
