@@ -168,7 +168,8 @@ def _cmd_bake(args: argparse.Namespace) -> int:
     result, summary = bake_file(args.take, args.to, fps=args.fps, order=args.order, mapping=mapping,
                                 recalibrate=args.recalibrate, meters_per_unit=args.meters_per_unit,
                                 progress=lambda line: print(line, file=sys.stderr),
-                                root_motion=not args.no_root_motion, align=args.align)
+                                root_motion=not args.no_root_motion, align=args.align,
+                                tilt=False if args.no_tilt else None)
     print(summary + _units_note(result.animation.skeleton, args.to, args.meters_per_unit))
     return 0
 
@@ -184,7 +185,7 @@ def _bake_onto_character(args: argparse.Namespace, mapping: Mapping | None) -> i
     character, meters_per_unit = read_character(args.rig)
     bone_map = BoneMap.parse(args.bone_map) if args.bone_map else None
     result = bake(read_take(args.take), fps=args.fps, mapping=mapping, recalibrate=args.recalibrate,
-                  root_motion=not args.no_root_motion, align=args.align)
+                  root_motion=not args.no_root_motion, align=args.align, tilt=False if args.no_tilt else None)
     actor = result.animation
     # the actor's reference is the stance it was calibrated in (its unmapped joints keep that pose)
     rt = Retarget(actor.skeleton, character, bone_map, source_stance=result.calibrations[0].stance_rotations,
@@ -726,6 +727,9 @@ def _build_parser() -> argparse.ArgumentParser:
                    help="ignore the take's calibrations and calibrate again from its stance window")
     p.add_argument("--no-root-motion", action="store_true",
                    help="keep the root at its stance position (default: the body travels by its foot contacts)")
+    p.add_argument("--no-tilt", action="store_true", help="keep the lean the body's accelerations leave in the "
+                   "devices' filters (default: taken off by the root's path when the take says its devices ran the "
+                   "default on-board filter)")
     p.add_argument("--align", action="store_true", help="stay aligned: correct segments' heading drift from the "
                    "knees' hinge constraint (off by default: it splits a disturbed segment's error with its "
                    "neighbour; bench/README.md, drift)")

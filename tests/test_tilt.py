@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from orient2_core.body.tilt import FILTER_ACC_TAU_S, TILT_FILTER, acceleration_tilt, remove_acceleration_tilt
@@ -74,3 +76,28 @@ def test_no_lean_at_rest_or_at_constant_speed_and_the_whole_body_turns() -> None
     remove_acceleration_tilt(rotations, translations, 60.0, 0.01)
     assert _deg(rotations[:, 0]).max() > 3.0  # the root (the whole body) turned back
     np.testing.assert_array_equal(rotations[:, 1:], np.tile(quat.identity(), (t.size, 2, 1)))
+
+
+def test_a_simulated_run_bakes_straighter_and_the_cli_can_keep_the_lean(tmp_path) -> None:
+    """Through the whole simulated chain (devices, radio, host): the simulator journals its devices' filter, so
+    bake takes the lean off by default; ``--no-tilt`` keeps it (the same as ``tilt=False``)."""
+    from orient2_core.body.bake import bake
+    from orient2_core.body.take import read_take
+    from orient2_core.cli import main
+    from orient2_core.formats.bvh import read_bvh
+    from orient2_core.sim.gait import locomotion
+    from orient2_core.sim.simulation import fidelity, simulate_take
+
+    skeleton = read_bvh(Path(__file__).resolve().parents[1] / "examples" / "data" / "cmu_02_01.bvh").skeleton
+    clip = locomotion(skeleton, "run")
+    cap = simulate_take(clip, tmp_path / "run.o2take", loss=0.0)
+    take = read_take(tmp_path / "run.o2take")
+    assert take.meta["device_filter"] == TILT_FILTER
+    auto, kept = bake(take, fps=clip.rate_hz), bake(take, fps=clip.rate_hz, tilt=False)
+    straight = fidelity(clip, auto.animation, cap.mapping).rot_mean_deg
+    leaning = fidelity(clip, kept.animation, cap.mapping).rot_mean_deg
+    assert leaning > 1.5 and straight < 0.5 * leaning
+    assert main(["bake", str(tmp_path / "run.o2take"), "--to", str(tmp_path / "kept.bvh"), "--fps", "60",
+                 "--no-tilt"]) == 0
+    cli = read_bvh(tmp_path / "kept.bvh")
+    assert np.degrees(quat.angle_between(cli.rotations[:, 0], kept.animation.rotations[:, 0])).max() < 0.01

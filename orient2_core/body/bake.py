@@ -387,7 +387,7 @@ def bake_file(take_path: str | os.PathLike[str], out_path: str | os.PathLike[str
               meters_per_unit: float | None = None,
               progress: Callable[[str], None] | None = None,
               root_motion: bool | RootMotionParams = True,
-              align: bool | AlignParams = False) -> tuple[Bake, str]:
+              align: bool | AlignParams = False, tilt: bool | None = None) -> tuple[Bake, str]:
     """Read a take, bake it, write BVH/USD by the extension of ``out_path``; returns the bake and a summary line.
     ``meters_per_unit`` for USD (None: chosen from the skeleton, ``skeleton.guess_meters_per_unit``). ``progress``
     receives a line after each stage (read, bake, write)."""
@@ -396,7 +396,8 @@ def bake_file(take_path: str | os.PathLike[str], out_path: str | os.PathLike[str
     t0 = time.perf_counter()
     take = read_take(take_path)
     say(f"read {take.n_frames} frames of {len(take.device_ids)} devices ({time.perf_counter() - t0:.1f} s)")
-    result = bake(take, fps=fps, mapping=mapping, recalibrate=recalibrate, root_motion=root_motion, align=align)
+    result = bake(take, fps=fps, mapping=mapping, recalibrate=recalibrate, root_motion=root_motion, align=align,
+                  tilt=tilt)
     anim = result.animation
     say(f"posed {anim.n_frames} frames of {len(anim.skeleton)} joints ({time.perf_counter() - t0:.1f} s)")
     write_animation(anim, out_path, order=order, meters_per_unit=meters_per_unit)
