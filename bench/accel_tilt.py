@@ -15,7 +15,9 @@ e2e bench's rotation error is within 0.1° of this). Columns:
 - **− lean (hips)**: the filter's error once the lean predicted from the *hips* device's true acceleration is
   taken off every segment (what a path-based removal, ``body.tilt``, can reach at best);
 - **τ 6 s / τ 10 s**: the filter with a longer accelerometer time constant; **VQF**: VQF 2.1 (9D, its defaults)
-  on the same samples. ``--broad`` adds the same time constants on BROAD (bench/filter_accuracy.py's metric).
+  on the same samples. ``--broad`` adds the same time constants on BROAD (bench/filter_accuracy.py's metric);
+- below, the filter on the **plausible** samples (the e2e bench's: 2 s from a source glitch), and on those of them
+  at least ``recover_s`` after the device's gyro was last railed (**settled**): what saturations leave.
 
 ``--segments CLIP`` prints one clip per segment (error, inclination, peak true rate, |a| p99, share of railed gyro
 and accelerometer samples).
@@ -34,6 +36,8 @@ import numpy as np
 import vqf
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from e2e_fidelity import plausible_samples  # bench/, beside this script
 
 from orient2_core.body.mapping import suggest_mapping
 from orient2_core.device.filter import FilterParams, estimate_orientation
@@ -56,9 +60,9 @@ G = 9.81
 RAILED = 0.97
 
 
-def devices(anim, seed: int = 0) -> tuple[float, list[dict]]:
-    """The clip's start (device clock) and per device: role, times, calibrated samples, truth, filter params."""
-    mapping = suggest_mapping(anim.skeleton)
+def devices(anim, mapping, seed: int = 0) -> tuple[float, list[dict]]:
+    """The clip's start (device clock) and per device: role, its column in ``mapping``, times, calibrated samples,
+    truth, filter params."""
     start = round(HOLD_S * anim.rate_hz) / anim.rate_hz
     out = []
     for d in subject_devices(held_clip(anim, start), mapping.joints, seed=seed, raw=True):
@@ -66,7 +70,8 @@ def devices(anim, seed: int = 0) -> tuple[float, list[dict]]:
         raw, cal = d.raw_samples(), d.calibration
         ok = raw.t_s >= GYRO_STARTUP_S + 1.0 / raw.rate_hz  # as the firmware: no sample from the gyros' turn-on
         truth = d.motion.evaluate(raw.t_s[ok])
-        out.append({"role": mapping.joints[d.device_id], "t": raw.t_s[ok], "rate": raw.rate_hz,
+        out.append({"role": mapping.joints[d.device_id], "col": list(mapping.device_ids).index(d.device_id),
+                    "t": raw.t_s[ok], "rate": raw.rate_hz,
                     "g": cal.gyro.to_units(raw.gyro[ok]), "a": cal.accel.to_units(raw.accel[ok]),
                     "m": cal.mag.to_units(raw.mag[ok]), "truth": truth, "params": filter_params(d.config),
                     "gyro_fs": d.sensors.gyro.full_scale, "accel_fs": d.sensors.accel.full_scale})
@@ -94,11 +99,25 @@ def lean(force_world: np.ndarray, rate_hz: float, tau_s: float) -> tuple[np.ndar
     return np.degrees(angle), quat.from_rotvec(axis / np.maximum(s, 1e-12)[:, None] * angle[:, None])
 
 
+def since_railed_s(d: dict) -> np.ndarray:
+    """Seconds since the device's gyro was last railed (inf before the first time)."""
+    t = d["t"]
+    railed = t[(np.abs(d["g"]) >= RAILED * d["gyro_fs"]).any(axis=1)]
+    if railed.size == 0:
+        return np.full(t.size, np.inf)
+    i = np.searchsorted(railed, t, side="right") - 1
+    return np.where(i >= 0, t - railed[np.maximum(i, 0)], np.inf)
+
+
 def run_clip(anim, name: str, seed: int) -> tuple[dict, list[dict]]:
-    start, devs = devices(anim, seed)
+    mapping = suggest_mapping(anim.skeleton)
+    start, devs = devices(anim, mapping, seed)
+    keep, _ = plausible_samples(anim, mapping)
+    recover_s = FilterParams().recover_s
     hips = devs[0]["truth"]
     _, hips_lean = lean(quat.rotate(hips.q, hips.acc_m_s2), devs[0]["rate"], FilterParams().tau_acc_s)
-    acc = {k: [] for k in ("filter", "incl", "lean", "minus_lean", "vqf", *(f"tau{t:g}" for t in TAUS_S))}
+    acc = {k: [] for k in ("filter", "incl", "lean", "minus_lean", "vqf", *(f"tau{t:g}" for t in TAUS_S),
+                           "plausible", "settled")}
     segments = []
     for d in devs:
         s, tr = d["t"] >= start, d["truth"]
@@ -109,6 +128,10 @@ def run_clip(anim, name: str, seed: int) -> tuple[dict, list[dict]]:
         n = min(len(q), len(hips_lean))
         straight = np.degrees(quat.angle_between(quat.multiply(quat.conjugate(hips_lean[:n]), q[:n]), tr.q[:n]))
         acc["filter"].append(err[s])
+        frame = np.clip(np.round((d["t"] - start) * anim.rate_hz).astype(int), 0, anim.n_frames - 1)
+        plausible = s & keep[frame, d["col"]]
+        acc["plausible"].append(err[plausible])
+        acc["settled"].append(err[plausible & (since_railed_s(d) >= recover_s)])
         acc["incl"].append(incl[s])
         acc["lean"].append(lean_deg[s])
         acc["minus_lean"].append(straight[s[:n]])
@@ -128,7 +151,10 @@ def run_clip(anim, name: str, seed: int) -> tuple[dict, list[dict]]:
     pooled = {k: np.concatenate(v) for k, v in acc.items()}
     row = {"clip": name, **{k: round(float(v.mean()), 2) for k, v in pooled.items()},
            "filter_p95": round(float(np.percentile(pooled["filter"], 95)), 2),
-           "r_lean_incl": round(float(np.corrcoef(pooled["lean"], pooled["incl"])[0, 1]), 3)}
+           "r_lean_incl": round(float(np.corrcoef(pooled["lean"], pooled["incl"])[0, 1]), 3),
+           "plausible_p95": round(float(np.percentile(pooled["plausible"], 95)), 2),
+           "settled_p95": round(float(np.percentile(pooled["settled"], 95)), 2),
+           "settled_share": round(pooled["settled"].size / pooled["plausible"].size, 3)}
     return row, segments
 
 
@@ -176,6 +202,11 @@ def main(argv: list[str] | None = None) -> int:
         vals = [r["filter"], r["filter_p95"], r["incl"], r["lean"], r["r_lean_incl"], r["minus_lean"],
                 *(r[f"tau{t:g}"] for t in TAUS_S), r["vqf"]]
         print(f"{r['clip']:<16}" + "".join(f"{v:>14.2f}" if k != 4 else f"{v:>14.3f}" for k, v in enumerate(vals)))
+    print("\nplausible samples (as bench/e2e_fidelity.py), and of those the ones a recovery period (recover_s) or "
+          "more after the device's gyro was last railed: mean / p95 (deg), share kept")
+    for r in rows:
+        print(f"{r['clip']:<16} plausible {r['plausible']:6.2f} / {r['plausible_p95']:6.2f}   settled "
+              f"{r['settled']:6.2f} / {r['settled_p95']:6.2f} ({r['settled_share']:.1%})")
     if per_segment:
         print(f"\n{per_segment['clip']} per segment:")
         keys = ("filter_deg", "incl_deg", "peak_dps", "acc_p99_g", "gyro_railed", "accel_railed")
