@@ -79,8 +79,8 @@ def test_no_lean_at_rest_or_at_constant_speed_and_the_whole_body_turns() -> None
 
 
 def test_a_simulated_run_bakes_straighter_and_the_cli_can_keep_the_lean(tmp_path) -> None:
-    """Through the whole simulated chain (devices, radio, host): the simulator journals its devices' filter, so
-    bake takes the lean off by default; ``--no-tilt`` keeps it (the same as ``tilt=False``)."""
+    """Through the whole simulated chain (devices, radio, host): the recorder journals the devices' filter (asked
+    over the link), so bake takes the lean off by default; ``--no-tilt`` keeps it (the same as ``tilt=False``)."""
     from orient2_core.body.bake import bake
     from orient2_core.body.take import read_take
     from orient2_core.cli import main
@@ -101,3 +101,20 @@ def test_a_simulated_run_bakes_straighter_and_the_cli_can_keep_the_lean(tmp_path
                  "--no-tilt"]) == 0
     cli = read_bvh(tmp_path / "kept.bvh")
     assert np.degrees(quat.angle_between(cli.rotations[:, 0], kept.animation.rotations[:, 0])).max() < 0.01
+
+
+def test_the_recorder_names_the_devices_filter_over_the_link() -> None:
+    """``record`` journals ``device_filter`` from the devices' own configuration: the firmware devices answer
+    ``filter_preset``; mixed presets or devices that cannot say (the emulator's replay devices) give none."""
+    from orient2_core.host.capture import _device_filter
+    from orient2_core.host.network import Network
+    from orient2_core.link.basestation import Basestation, simulated_network
+
+    clip = Path(__file__).resolve().parents[1] / "examples" / "data" / "cmu_02_01.bvh"
+    with Basestation(simulated_network(3, motion=clip, seed=3)) as bs, Network.open(bs.path) as net:
+        assert _device_filter(net, [1, 2, 3]) == TILT_FILTER
+        net.set_config(2, "filter_preset", "paper")
+        assert _device_filter(net, [1, 2, 3]) is None
+        assert _device_filter(net, [2]) == "paper"
+    with Basestation(simulated_network(2, seed=3)) as bs, Network.open(bs.path) as net:
+        assert _device_filter(net, [1, 2]) is None

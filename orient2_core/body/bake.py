@@ -24,8 +24,8 @@ the stream's latency estimated, its noise averaged, dropouts bridged), the fit i
 Acceleration tilt (``tilt``, with root motion): the lean a change of the body's velocity leaves in every device's
 estimate (its filter low-passes the accelerometer) is predicted from the root's path and taken off the body
 (:mod:`orient2_core.body.tilt`), and root motion runs again. By default only for takes whose ``meta`` says the devices
-ran the default on-board filter (``"device_filter": "ours"``, as the simulator journals): on other orientations it
-would add the lean it removes.
+ran the default on-board filter (``"device_filter": "ours"``, which ``host.capture.record`` journals from the
+devices' configuration): on other orientations it would add the lean it removes.
 
 Stay aligned (``align``, off by default): the body-model heading correction of
 :class:`orient2_core.body.align.StayAligned` (the knees' hinge constraint) is run over the resampled device

@@ -666,6 +666,19 @@ class StatusLine:
             self._width = 0
 
 
+def _device_filter(net: CaptureSource, devices: Sequence[int]) -> str | None:
+    """The on-board filter preset (``filter_preset``) every device reports, or None when they differ or the source
+    cannot say (no configuration requests, or a device does not answer one)."""
+    get = getattr(net, "get_config", None)
+    if get is None:
+        return None
+    try:
+        presets = {str(get(d, "filter_preset")) for d in devices}
+    except Orient2Error:
+        return None
+    return presets.pop() if len(presets) == 1 else None
+
+
 def record(net: CaptureSource, capture: Capture, path: str | os.PathLike[str], *, stance_s: float,
            seconds: float | None = None, capture_start: Callable[[Frame], float] | None = None,
            timeout_s: float = 2.0, status: StatusLine | None = None, say: Callable[[str], None] | None = None,
@@ -675,13 +688,18 @@ def record(net: CaptureSource, capture: Capture, path: str | os.PathLike[str], *
     ``seconds`` (None: until Ctrl-C or the link ends). ``capture_start(first_frame)``: the instant the capture
     starts at instead (the stance window then ends there at the latest). Ctrl-C ends the take cleanly (reason
     ``stop``); a link failure during the stance, or before a ``seconds`` take is complete, is raised after the take
-    is closed. Returns once the journal is closed on disk."""
+    is closed. Unless ``meta`` names it, the take's ``meta`` names the devices' on-board filter (``device_filter``,
+    their ``filter_preset``, asked over the link) when they all report the same one. Returns once the journal is
+    closed on disk."""
     check_overwrite(path, overwrite)
     answered = {d.address for d in net.discover()}
     absent = [d for d in capture.device_ids if d not in answered]
     if absent:
         raise MappingError(f"mapped device(s) {absent} did not answer discovery (heard: {sorted(answered)})")
     say = say or (lambda _line: None)
+    if "device_filter" not in (meta or {}):  # bake models this filter's acceleration lean (body.tilt) when named
+        preset = _device_filter(net, capture.device_ids)
+        meta = {**(meta or {}), **({} if preset is None else {"device_filter": preset})}
     summary: TakeSummary | None = None
     journal: Journal | None = None
     failure: LinkError | None = None

@@ -103,8 +103,8 @@ def _with_heading_pose(anim: Animation, hold_s: float, heading_s: float,
 
 
 def _device_filter(devices: Sequence[Device]) -> str | None:
-    """The on-board filter preset all the devices run (journalled: bake's acceleration-tilt removal models it), or
-    None when they differ."""
+    """The on-board filter preset all the simulated devices run, for the take's meta (the recorder would otherwise
+    ask each device over the link, which costs the stance window simulated time), or None when they differ."""
     presets = {d.config.filter_preset for d in devices}
     return presets.pop() if len(presets) == 1 else None
 
