@@ -46,7 +46,7 @@ import numpy as np
 from orient2_core.body import stance
 from orient2_core.body.mapping import Mapping
 from orient2_core.errors import LinkError, Orient2Error
-from orient2_core.host.capture import Capture, EndReason, LinkCounters, TakeSummary
+from orient2_core.host.capture import Capture, EndReason, LinkCounters, TakeSummary, device_filter
 from orient2_core.host.network import DeviceInfo, DeviceStatus, Frame
 from orient2_core.host.plugins import FramePlugin
 from orient2_core.host.source import CaptureSource, open_source
@@ -184,6 +184,7 @@ class _Connection:
     net: CaptureSource
     devices: list[DeviceInfo]
     statuses: dict[int, DeviceStatus]
+    device_filter: str | None  # the on-board filter preset every device runs (None: they differ or cannot say)
 
 
 #: Whether an open session keeps the objects older than it out of the garbage collector's scans (module docstring).
@@ -215,6 +216,7 @@ class LiveSession:
         self.last_frame: Frame | None = None
         self.last_take: TakeSummary | None = None
         self.heading_result: str | None = None  # what the last heading pose gave (or why it could not)
+        self.device_filter: str | None = None  # journalled with every take: bake models its acceleration lean
         self.simulator: subprocess.Popen | None = None
         self.sim_clip: Animation | None = None  # the built-in simulator's clip (its first frame is the stance)
         self._pending_rig: bpy.types.Object | None = None
@@ -242,10 +244,11 @@ class LiveSession:
             for d in devices:
                 with contextlib.suppress(Orient2Error):
                     statuses[d.address] = net.status(d.address)
+            preset = device_filter(net, [d.address for d in devices])
             if self._cancel.is_set():
                 raise LinkError("connect cancelled")
             net.start([d.address for d in devices], rate_hz=self.rate_hz)
-            self._result.put(_Connection(net, devices, statuses))
+            self._result.put(_Connection(net, devices, statuses, preset))
         except BaseException as exc:
             if net is not None:
                 with contextlib.suppress(Exception):
@@ -299,6 +302,7 @@ class LiveSession:
             self._closed.set()
             return False
         self.net, self.devices, self.statuses = result.net, result.devices, result.statuses
+        self.device_filter = result.device_filter
         self.capture = Capture(self.addresses, self.rate_hz, live_pose=True, link_stats=self._link_stats,
                                plugins=self._plugins())
         self.counters.link = self.capture.counters
@@ -404,7 +408,9 @@ class LiveSession:
         """Start a take at ``path`` and list it in the current scene at once."""
         if self.capture is None:
             raise LinkError("not streaming: Connect first")
-        self.capture.start_recording(path, meta={"source": "blender", "blender": bpy.app.version_string})
+        meta = {"source": "blender", "blender": bpy.app.version_string,
+                **({} if self.device_filter is None else {"device_filter": self.device_filter})}
+        self.capture.start_recording(path, meta=meta)
         self._scene = bpy.context.scene
         list_take(self._scene, Path(path))
 

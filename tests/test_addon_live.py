@@ -141,6 +141,7 @@ def test_stream_calibrate_record_bake_export(rig, tmp_path):
     take = read_take(take_path)
     assert take.n_frames >= 220 and take.skeleton.names == names and len(take.calibrations) == 1
     assert take.link_stats[-1]["end_reason"] == "stop"
+    assert "device_filter" not in take.meta  # asked at Connect: the clip-less simulator's devices cannot say
     # on the basestation's capture clock, like `orient2 record`'s takes: one frame period apart, marks inside
     np.testing.assert_allclose(np.diff(take.frame_time_s), 1 / take.rate_hz, atol=1e-6)
     # recording starts between timer ticks: after the last frame shown, so just before the first frame journalled

@@ -139,6 +139,7 @@ act = rig.animation_data.action
 assert act is not None
 take = read_take(take_path)
 assert take.n_frames >= 64, take.n_frames
+assert take.meta["device_filter"] == "ours"  # asked at Connect, as `orient2 record` does: bake models its lean
 core = bake(take).animation
 assert core.n_frames >= 64
 start, end = act.frame_range

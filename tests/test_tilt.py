@@ -106,15 +106,15 @@ def test_a_simulated_run_bakes_straighter_and_the_cli_can_keep_the_lean(tmp_path
 def test_the_recorder_names_the_devices_filter_over_the_link() -> None:
     """``record`` journals ``device_filter`` from the devices' own configuration: the firmware devices answer
     ``filter_preset``; mixed presets or devices that cannot say (the emulator's replay devices) give none."""
-    from orient2_core.host.capture import _device_filter
+    from orient2_core.host.capture import device_filter
     from orient2_core.host.network import Network
     from orient2_core.link.basestation import Basestation, simulated_network
 
     clip = Path(__file__).resolve().parents[1] / "examples" / "data" / "cmu_02_01.bvh"
     with Basestation(simulated_network(3, motion=clip, seed=3)) as bs, Network.open(bs.path) as net:
-        assert _device_filter(net, [1, 2, 3]) == TILT_FILTER
+        assert device_filter(net, [1, 2, 3]) == TILT_FILTER
         net.set_config(2, "filter_preset", "paper")
-        assert _device_filter(net, [1, 2, 3]) is None
-        assert _device_filter(net, [2]) == "paper"
+        assert device_filter(net, [1, 2, 3]) is None
+        assert device_filter(net, [2]) == "paper"
     with Basestation(simulated_network(2, seed=3)) as bs, Network.open(bs.path) as net:
-        assert _device_filter(net, [1, 2]) is None
+        assert device_filter(net, [1, 2]) is None

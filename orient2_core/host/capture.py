@@ -725,7 +725,7 @@ class StatusLine:
             self._width = 0
 
 
-def _device_filter(net: CaptureSource, devices: Sequence[int]) -> str | None:
+def device_filter(net: CaptureSource, devices: Sequence[int]) -> str | None:
     """The on-board filter preset (``filter_preset``) every device reports, or None when they differ or the source
     cannot say (no configuration requests, or a device does not answer one)."""
     get = getattr(net, "get_config", None)
@@ -757,7 +757,7 @@ def record(net: CaptureSource, capture: Capture, path: str | os.PathLike[str], *
         raise MappingError(f"mapped device(s) {absent} did not answer discovery (heard: {sorted(answered)})")
     say = say or (lambda _line: None)
     if "device_filter" not in (meta or {}):  # bake models this filter's acceleration lean (body.tilt) when named
-        preset = _device_filter(net, capture.device_ids)
+        preset = device_filter(net, capture.device_ids)
         meta = {**(meta or {}), **({} if preset is None else {"device_filter": preset})}
     summary: TakeSummary | None = None
     journal: Journal | None = None
