@@ -218,7 +218,7 @@ def saturation_recovery_s(clip: Animation, baked: Animation, mapping: Mapping, c
     out = []
     for k, (raw, dev) in enumerate(zip(raws, cap.devices, strict=True)):
         g = dev.calibration.gyro.to_units(raw.gyro)
-        railed = np.abs(g).max(axis=1) >= RAILED * dev.sensors.gyro.full_scale
+        railed = np.abs(g).max(axis=1) >= RAILED * dev.gyro_full_scale_rad_s
         railed &= raw.t_s >= cap.clip_start_s
         t = raw.t_s[railed]
         if t.size == 0:
@@ -277,7 +277,7 @@ def run_clip(path: Path, loss: float, seed: int, workdir: Path) -> dict:
     rows["+ reference, unstamped"] = {**fidelity(clip, estimated.animation, cap.mapping).as_dict(),
                                       **motion_metrics(clip, estimated.animation, soles, steps, torso)}
     stance = stance_pose(clip.skeleton, clip, 0)
-    raws = [d.raw_samples() for d in cap.devices]
+    raws = [d.raw for d in cap.devices]
     recovery = saturation_recovery_s(clip, baked, cap.mapping, cap, raws)
     for method in ("gyro only", "accel/mag only"):
         take = baseline_take(raws, cap, chain, method)

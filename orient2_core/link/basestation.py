@@ -67,6 +67,13 @@ either mode.
 Threads: :meth:`Basestation.serve_forever` runs the loop in the calling thread until :meth:`shutdown`; or use
 :meth:`start` (a background thread) and :meth:`close`. Fault hooks for tests and demos (``power_cycle``,
 ``jam``, ``inject_garbage``) run inside the loop via :meth:`call_soon`, so the simulation stays single-threaded.
+
+Process (:class:`ForkedStation`, POSIX): the emulator serving a network in a child process of its own, forked from
+this one (the devices built here are the child's as they are: nothing is rebuilt, pickled or re-imported), so the
+simulated link and a host in this process run on different cores and never share an interpreter lock, as with
+hardware; the host opens the pty like any port. On close the child stops serving and sends back its ``stats`` and
+whatever ``final(net)`` makes of the network's end state (the devices' state lives in the child). The child also
+ends when this process dies, and ignores Ctrl-C (its parent's close ends it).
 """
 
 from __future__ import annotations
@@ -74,9 +81,12 @@ from __future__ import annotations
 import contextlib
 import errno
 import fcntl
+import multiprocessing
+import multiprocessing.connection
 import os
 import queue
 import select
+import signal
 import threading
 import time
 import tty
@@ -94,7 +104,7 @@ from orient2_core.link.mac import BASE_ADDRESS, FrameReport, Received, ReplayDev
 from orient2_core.link.radio import Bernoulli, GilbertElliott, LossModel, NoLoss
 from orient2_core.model import quat
 
-__all__ = ["Basestation", "open_pty", "replay_table", "simulated_network", "subject_devices"]
+__all__ = ["Basestation", "ForkedStation", "open_pty", "replay_table", "simulated_network", "subject_devices"]
 
 #: Config key answering the comma-separated list of a device's config keys.
 KEYS_KEY = "keys"
@@ -735,3 +745,106 @@ class Basestation:
             return
         if self._pending.pop((packet.src, packet.seq or 0), None) is not None:
             self._send(payload, packet.seq, src=packet.src)
+
+
+#: A forked emulator has this long to open its pty, and to send back its end state once asked to stop (s).
+_FORK_START_S = 30.0
+_FORK_FINISH_S = 60.0
+
+
+class ForkedStation:
+    """A :class:`Basestation` (``paced`` and ``station_kw`` as there) serving ``net`` in a forked child process
+    (module docstring, Process). :attr:`path` is the pty to open; :meth:`close` (or leaving the ``with`` block)
+    stops the child and fills :attr:`stats` (the emulator's) and :attr:`final` (``final(net)`` in the child, which
+    must be picklable; None without ``final``). :class:`~orient2_core.errors.LinkError` if the child fails."""
+
+    def __init__(self, net: TdmaNetwork, *, paced: bool = True, final: Callable[[TdmaNetwork], Any] | None = None,
+                 **station_kw: Any) -> None:
+        self.stats: dict[str, Any] = {}
+        self.final: Any = None
+        ctx = multiprocessing.get_context("fork")
+        self._conn, child_end = ctx.Pipe()
+        self._proc = ctx.Process(target=_serve_forked, args=(net, paced, final, station_kw, child_end, self._conn),
+                                 name="orient2-basestation", daemon=True)
+        self._proc.start()
+        child_end.close()
+        try:
+            self.path: str = self._receive("path", _FORK_START_S)
+        except BaseException:
+            self._kill()
+            raise
+
+    def __enter__(self) -> ForkedStation:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if exc[0] is None:
+            self.close()
+        else:  # the host failed: end the child without waiting for its state
+            self._kill()
+
+    def close(self) -> None:
+        """Stop the child (a running capture is stopped, as by :meth:`Basestation.serve_forever`), take its end
+        state and wait for it to exit."""
+        if self._conn.closed:
+            return
+        try:
+            with contextlib.suppress(OSError):
+                self._conn.send("stop")
+            self.stats, self.final = self._receive("done", _FORK_FINISH_S)
+            self._proc.join(timeout=5.0)
+        finally:
+            self._kill()
+
+    def _receive(self, kind: str, timeout_s: float) -> Any:
+        try:
+            if not self._conn.poll(timeout_s):
+                raise LinkError(f"the basestation process sent nothing for {timeout_s:g} s")
+            got, *value = self._conn.recv()
+        except (EOFError, OSError):
+            self._proc.join(timeout=1.0)
+            raise LinkError(f"the basestation process ended (exit status {self._proc.exitcode})") from None
+        if got == "error":
+            raise LinkError(f"the basestation process failed: {value[0]}")
+        if got != kind:
+            raise LinkError(f"the basestation process sent {got!r}, expected {kind!r}")
+        return value[0] if len(value) == 1 else tuple(value)
+
+    def _kill(self) -> None:
+        if self._proc.is_alive():
+            self._proc.kill()
+        self._proc.join(timeout=5.0)
+        self._conn.close()
+
+
+def _serve_forked(net: TdmaNetwork, paced: bool, final: Callable[[TdmaNetwork], Any] | None,
+                  station_kw: dict[str, Any], conn: multiprocessing.connection.Connection,
+                  parent_end: multiprocessing.connection.Connection) -> None:
+    """The forked child of :class:`ForkedStation`: serve until told to stop or the parent is gone, then send the
+    end state."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # a Ctrl-C reaches the parent, whose close ends this process
+    parent_end.close()
+    parent = multiprocessing.parent_process()
+    try:
+        station = Basestation(net, paced=paced, **station_kw)
+    except Exception as exc:  # reported to the parent, which raises it as a LinkError
+        conn.send(("error", f"{type(exc).__name__}: {exc}"))
+        return
+
+    def watch() -> None:  # a stop request, or the parent gone (its sentinel turns readable when it exits)
+        multiprocessing.connection.wait([conn, *([parent.sentinel] if parent is not None else [])])
+        station.shutdown()
+
+    conn.send(("path", station.path))
+    threading.Thread(target=watch, name="orient2-basestation-watch", daemon=True).start()
+    try:
+        station.serve_forever()
+        end = final(net) if final is not None else None
+    except Exception as exc:  # reported to the parent, which raises it as a LinkError
+        with contextlib.suppress(OSError):
+            conn.send(("error", f"{type(exc).__name__}: {exc}"))
+        return
+    finally:
+        station.close()
+    with contextlib.suppress(OSError):
+        conn.send(("done", station.stats, end))

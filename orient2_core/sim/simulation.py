@@ -6,7 +6,8 @@ segment (the auto-suggested 15-device layout by default; :func:`basestation.subj
 (random, seeded: the stance calibration must find it), its sensors synthesised from the segment's motion
 (:meth:`motion.MotionTrack.from_animation`: orientation *and* position, so the body's linear acceleration
 disturbs the accelerometer), factory-calibrated, on the simulated radio (``mac.TdmaNetwork``, datasheet noise,
-``loss`` per packet), behind the basestation emulator on a real pty; the host side is
+``loss`` per packet), behind the basestation emulator on a real pty, which serves from a process of its own
+(``basestation.ForkedStation``: the link and the host run on different cores, as with hardware); the host side is
 :func:`capture.record` (the capture engine) on :class:`network.Network` through pyserial, exactly as with
 hardware. It lives in the faces layer: the host layer never imports the simulator.
 
@@ -33,7 +34,6 @@ scaling the simulator uses (``motion.SUBJECT_HEIGHT_M / skeleton.height()``).
 from __future__ import annotations
 
 import os
-import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -45,22 +45,22 @@ from orient2_core.body.bake import journal_heading
 from orient2_core.body.mapping import Mapping, suggest_mapping
 from orient2_core.body.stance import Calibration, second_stance, stance_pose
 from orient2_core.body.take import TakeWriter, read_take
-from orient2_core.device.firmware import Device
 from orient2_core.device.motion import SUBJECT_HEIGHT_M, min_jerk
 from orient2_core.errors import LinkError, MappingError
 from orient2_core.formats.bvh import read_bvh
 from orient2_core.host.capture import Capture, StatusLine, TakeSummary, record
 from orient2_core.host.network import Frame, Network
 from orient2_core.host.plugins import FramePlugin
-from orient2_core.link.basestation import Basestation, subject_devices
+from orient2_core.link.basestation import ForkedStation, subject_devices
 from orient2_core.link.mac import TdmaNetwork
 from orient2_core.link.radio import Bernoulli, NoLoss
 from orient2_core.model import quat
+from orient2_core.model.calibration import DeviceCalibration, RawBlock
 from orient2_core.model.skeleton import Animation
 from orient2_core.sim.tracker import TrackerSpec, tracker_stream
 
-__all__ = ["Fidelity", "PathError", "SimulatedCapture", "fidelity", "held_clip", "path_error", "simulate_take",
-           "turned"]
+__all__ = ["Fidelity", "PathError", "SimulatedCapture", "SimulatedDevice", "fidelity", "held_clip", "path_error",
+           "simulate_take", "turned"]
 
 def held_clip(animation: Animation, hold_s: float) -> Animation:
     """``animation`` with its first frame held for ``hold_s`` (a whole number of frames) before it plays."""
@@ -111,16 +111,34 @@ def _device_clock_offset_s(frame: Frame) -> float:
     return float(np.median(frame.sample_time_s[present])) - frame.frame_time_s
 
 
+@dataclass(frozen=True, eq=False)
+class SimulatedDevice:
+    """What a simulated device left behind (its state lives in the emulator's process): its address, the
+    calibration in its EEPROM, its gyro's selected range (rad/s: where it saturates) and, when asked for (``raw``),
+    every raw sensor sample it took."""
+
+    address: int
+    calibration: DeviceCalibration
+    gyro_full_scale_rad_s: float
+    raw: RawBlock | None
+
+
+def _left_behind(net: TdmaNetwork, raw: bool) -> list[SimulatedDevice]:
+    """The devices' end state, in address order (run in the emulator's process: ``ForkedStation``'s ``final``)."""
+    return [SimulatedDevice(a, mac.source.calibration, mac.source.sensors.gyro.full_scale,
+                            mac.source.raw_samples() if raw else None) for a, mac in sorted(net.devices.items())]
+
+
 @dataclass(eq=False)
 class SimulatedCapture:
     """A simulated capture: the source clip, the mapping, where the clip started on the take's clock, the
-    session summary and the devices (for their raw samples)."""
+    session summary and what the devices left behind (their calibrations and raw samples)."""
 
     clip: Animation
     mapping: Mapping
     clip_start_s: float
     summary: TakeSummary
-    devices: list[Device]
+    devices: list[SimulatedDevice]
     #: the calibration with the estimated heading, when the subject held the heading pose (``heading_s``)
     heading: Calibration | None = None
     #: wall seconds spent making the devices (motion tracks, sensors, filters) and running the simulated link
@@ -162,10 +180,7 @@ def simulate_take(clip: str | os.PathLike[str] | Animation, out: str | os.PathLi
     setup_s = time.perf_counter() - t0
     net = TdmaNetwork(devices, addresses=sorted(mapping.device_ids), loss=Bernoulli(loss) if loss else NoLoss(),
                       seed=seed)
-    station = Basestation(net, paced=paced)
-    thread = threading.Thread(target=station.serve_forever, name="orient2-sim-basestation", daemon=True)
-    thread.start()
-    try:
+    with ForkedStation(net, paced=paced, final=lambda n: _left_behind(n, raw)) as station:
         with Network.open(station.path, timeout_s=5.0) as host:
             capture = Capture(sorted(mapping.device_ids), rate_hz, skeleton=anim.skeleton, mapping=mapping,
                               stance=stance_pose(anim.skeleton, anim, 0), plugins=plugins)
@@ -177,10 +192,6 @@ def simulate_take(clip: str | os.PathLike[str] | Animation, out: str | os.PathLi
                                        "loss": loss, "seed": seed})
             finally:
                 capture.close()
-    finally:
-        station.shutdown()
-        thread.join(timeout=10.0)
-        station.close()
     if summary.stance_frames < 2:
         raise MappingError(f"the simulated capture started too late for a stance window before {clip_start_s} s")
     heading = None
@@ -194,7 +205,8 @@ def simulate_take(clip: str | os.PathLike[str] | Animation, out: str | os.PathLi
                                                      hold_s=min(1.0, clip_start_s))
         with TakeWriter.reopen(out) as writer:
             writer.append_positions(point, arrival, ned, source="simulated tracker", capture_times_s=stamps)
-    return SimulatedCapture(anim, mapping, clip_start_s, summary, devices, heading, setup_s, station.stats["link_s"])
+    return SimulatedCapture(anim, mapping, clip_start_s, summary, station.final, heading, setup_s,
+                            station.stats["link_s"])
 
 
 @dataclass(frozen=True)
