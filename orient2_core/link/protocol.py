@@ -166,23 +166,42 @@ def pack_smallest_three(q_int16: tuple[int, int, int, int]) -> int:
     """One int16 wire quaternion as a 48-bit integer: the index of the largest |component| in bits 45-46 and the
     other three, sign-normalised so the dropped one is positive, as 15-bit two's-complement values in bits 30-44,
     15-29, 0-14. Scalar, pure Python: this runs once per packet, where numpy's per-call cost would dominate."""
-    q = [c / quat.INT16_SCALE for c in q_int16]
-    norm = math.sqrt(sum(c * c for c in q))
-    _check(len(q) == 4 and norm > 0, f"not a quaternion: {q_int16!r}")
-    idx = max(range(4), key=lambda i: abs(q[i]))
+    if len(q_int16) != 4:
+        raise ProtocolError(f"not a quaternion: {q_int16!r}")
+    s = quat.INT16_SCALE
+    q = [q_int16[0] / s, q_int16[1] / s, q_int16[2] / s, q_int16[3] / s]
+    norm = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    if not norm > 0:
+        raise ProtocolError(f"not a quaternion: {q_int16!r}")
+    idx, big = 0, abs(q[0])  # the first largest |component|
+    for i in (1, 2, 3):
+        if abs(q[i]) > big:
+            idx, big = i, abs(q[i])
     scale = (_SMALLEST_THREE_SCALE if q[idx] >= 0 else -_SMALLEST_THREE_SCALE) / norm
-    v0, v1, v2 = (max(-16383, min(16383, round(q[i] * scale))) & 0x7FFF for i in range(4) if i != idx)
-    return idx << 45 | v0 << 30 | v1 << 15 | v2
+    packed = idx << 45
+    shift = 30
+    for i in (0, 1, 2, 3):
+        if i != idx:
+            v = round(q[i] * scale)
+            packed |= ((16383 if v > 16383 else -16383 if v < -16383 else v) & 0x7FFF) << shift
+            shift -= 15
+    return packed
 
 
 def unpack_smallest_three(packed: int) -> tuple[int, int, int, int]:
     """Inverse of :func:`pack_smallest_three`, back to an int16 wire quaternion by the rule of
     ``quat.encode_int16`` (unit norm, w >= 0, ``round(c · 32767)``)."""
-    c = [((((packed >> shift) & 0x7FFF) ^ 0x4000) - 0x4000) / _SMALLEST_THREE_SCALE for shift in (30, 15, 0)]
-    c.insert((packed >> 45) & 0x3, math.sqrt(max(0.0, 1.0 - sum(x * x for x in c))))
-    scale = (-quat.INT16_SCALE if c[0] < 0 else quat.INT16_SCALE) / math.sqrt(sum(x * x for x in c))
-    w, x, y, z = (round(max(-quat.INT16_SCALE, min(quat.INT16_SCALE, v * scale))) for v in c)
-    return w, x, y, z
+    k = _SMALLEST_THREE_SCALE
+    a = ((((packed >> 30) & 0x7FFF) ^ 0x4000) - 0x4000) / k
+    b = ((((packed >> 15) & 0x7FFF) ^ 0x4000) - 0x4000) / k
+    d = (((packed & 0x7FFF) ^ 0x4000) - 0x4000) / k
+    c = [a, b, d]
+    c.insert((packed >> 45) & 0x3, math.sqrt(max(0.0, 1.0 - (a * a + b * b + d * d))))
+    top = quat.INT16_SCALE
+    scale = (-top if c[0] < 0 else top) / math.sqrt(c[0] * c[0] + c[1] * c[1] + c[2] * c[2] + c[3] * c[3])
+    w, x, y, z = (c[0] * scale, c[1] * scale, c[2] * scale, c[3] * scale)
+    return (round(top if w > top else -top if w < -top else w), round(top if x > top else -top if x < -top else x),
+            round(top if y > top else -top if y < -top else y), round(top if z > top else -top if z < -top else z))
 
 
 def encode_smallest_three(q_int16: ArrayLike) -> NDArray[np.uint64]:
@@ -286,7 +305,8 @@ class Sync(Payload):
     @classmethod
     def unpack(cls, type_byte: int, body: bytes) -> Payload:
         frame, slots, control, owner = _struct("<HBBB", body, "Sync")
-        _check(control & ~1 == 0, f"Sync control bits 0x{control:02x} undefined")
+        if control & ~1:
+            raise ProtocolError(f"Sync control bits 0x{control:02x} undefined")
         return cls(frame, slots, bool(control & 1), owner)
 
 
@@ -306,7 +326,7 @@ class Orientation(Payload):
     compact: bool = True
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "q_int16", tuple(int(c) for c in self.q_int16))
+        object.__setattr__(self, "q_int16", tuple(map(int, self.q_int16)))
         _check(len(self.q_int16) == 4, "q_int16 needs 4 components")
 
     @property
@@ -323,7 +343,8 @@ class Orientation(Payload):
     @classmethod
     def unpack(cls, type_byte: int, body: bytes) -> Payload:
         if type_byte == cls.COMPACT_TYPE:
-            _check(len(body) == 9, f"compact Orientation payload must be 9 bytes, got {len(body)}")
+            if len(body) != 9:
+                raise ProtocolError(f"compact Orientation payload must be 9 bytes, got {len(body)}")
             packed = int.from_bytes(body[:6], "little")
             _check(packed >> 47 == 0, "compact Orientation spare bit set")
             return cls(unpack_smallest_three(packed), int.from_bytes(body[6:], "little"), True)
@@ -832,7 +853,7 @@ class FrameEntry:
     q_int16: tuple[int, int, int, int]
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "q_int16", tuple(int(c) for c in self.q_int16))
+        object.__setattr__(self, "q_int16", tuple(map(int, self.q_int16)))
 
 
 @dataclass(frozen=True)
@@ -905,6 +926,7 @@ class Packet:
 
 
 _HEADER_FIELDS = ((_F_SRC, "src", "B"), (_F_DST, "dst", "B"), (_F_SEQ, "seq", "B"), (_F_TIME, "time_us", "I"))
+_HEADER_UNPACK = tuple((bit, name, "<" + code, struct.calcsize(code)) for bit, name, code in _HEADER_FIELDS)
 
 
 def encode(packet: Packet) -> bytes:
@@ -927,7 +949,8 @@ def encode(packet: Packet) -> bytes:
         fmt += "B"
         values.append(len(body))
     data = _pack_struct(fmt, flags, packet.type_byte, *values) + body
-    _check(len(data) + _CRC_BYTES <= MAX_PACKET_SIZE, f"packet of {len(data) + 2} bytes exceeds {MAX_PACKET_SIZE}")
+    if len(data) + _CRC_BYTES > MAX_PACKET_SIZE:
+        raise ProtocolError(f"packet of {len(data) + 2} bytes exceeds {MAX_PACKET_SIZE}")
     return data + crc16(data).to_bytes(2, "big")
 
 
@@ -937,19 +960,24 @@ def _crc_ok(data: bytes) -> bool:
 
 def decode(data: bytes) -> Packet:
     """Parse one packet (header, payload, CRC). Raises :class:`ProtocolError` when anything is wrong."""
-    data = bytes(data)
-    _check(4 <= len(data) <= MAX_PACKET_SIZE, f"a packet is 4 to {MAX_PACKET_SIZE} bytes, got {len(data)}")
+    if type(data) is not bytes:
+        data = bytes(data)
+    n = len(data)
+    if not 4 <= n <= MAX_PACKET_SIZE:
+        raise ProtocolError(f"a packet is 4 to {MAX_PACKET_SIZE} bytes, got {n}")
     _check(_crc_ok(data), "CRC mismatch")
     flags, type_byte = data[0], data[1]
-    _check(flags & _F_RESERVED == 0, f"reserved flag bits set in 0x{flags:02x}")
+    if flags & _F_RESERVED:
+        raise ProtocolError(f"reserved flag bits set in 0x{flags:02x}")
     cls = _PAYLOAD_TYPES.get(type_byte)
-    _check(cls is not None, f"unknown packet type 0x{type_byte:02x}")
+    if cls is None:
+        raise ProtocolError(f"unknown packet type 0x{type_byte:02x}")
     pos, header = 2, {}
-    for bit, name, code in _HEADER_FIELDS:
+    for bit, name, code, size in _HEADER_UNPACK:
         if flags & bit:
-            size = struct.calcsize(code)
-            _check(pos + size <= len(data) - 2, f"header field {name} truncated")
-            header[name] = struct.unpack_from("<" + code, data, pos)[0]
+            if pos + size > n - 2:
+                raise ProtocolError(f"header field {name} truncated")
+            header[name] = struct.unpack_from(code, data, pos)[0]
             pos += size
     body = data[pos + (1 if flags & _F_LEN else 0) : -2]
     if flags & _F_LEN:
