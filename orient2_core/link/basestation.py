@@ -555,11 +555,12 @@ class Basestation:
         return self.clock_start_us + round((self.net.now - self._capture_t0) * 1e6)
 
     def _write(self, data: bytes) -> None:
+        """Queue ``data`` for the pty; the loop writes what is queued once per turn (one system call for the
+        frames a turn produced)."""
         if len(self._out) + len(data) > self.max_backlog_bytes:
             self.stats["dropped_bytes"] += len(data)
             return
         self._out += data
-        self._flush()
 
     def _flush(self) -> None:
         try:

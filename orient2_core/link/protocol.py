@@ -874,10 +874,12 @@ class FrameSamples(Payload):
 
     def pack(self) -> bytes:
         _check(len(self.entries) <= 255 and len(self.missing) <= 255, "at most 255 entries and 255 missing")
-        parts = [_pack_struct("<IIB", wrap32(self.frame), wrap32(self.frame_time_us), len(self.entries))]
-        parts += [_pack_struct("<BI4h", e.address, wrap32(e.sample_time_us), *e.q_int16) for e in self.entries]
-        parts.append(_pack_struct(f"<B{len(self.missing)}B", len(self.missing), *self.missing))
-        return b"".join(parts)
+        values: list[int] = [wrap32(self.frame), wrap32(self.frame_time_us), len(self.entries)]
+        for e in self.entries:
+            values += (e.address, wrap32(e.sample_time_us), *e.q_int16)
+        values.append(len(self.missing))
+        values += self.missing
+        return _pack_struct(f"<IIB{'BI4h' * len(self.entries)}B{len(self.missing)}B", *values)
 
     @classmethod
     def unpack(cls, type_byte: int, body: bytes) -> Payload:

@@ -228,7 +228,7 @@ class Channel:
         sync_start = tx.start_s + self._sync_offset_s
         sender, start, end = tx.sender, tx.start_s, tx.end_s
         src = sender.address
-        jammed = any(a < end and b > start for a, b in self.interference)
+        jammed = bool(self.interference) and any(a < end and b > start for a, b in self.interference)
         # what else was on air meanwhile (a transmission a delivery below starts begins after ``end``)
         overlapping = [o for o in self._active if o is not tx and o.start_s < end and o.end_s > start]
         rssi_of, stats = self.rssi_dbm, self.stats
@@ -238,8 +238,8 @@ class Channel:
             if ready is None or ready > sync_start or rx is sender:
                 continue
             rssi = rssi_of(src, rx.address)
-            if jammed or any(rssi - rssi_of(o.sender.address, rx.address) < self.capture_db
-                             for o in overlapping if o.sender is not rx):
+            if jammed or (overlapping and any(rssi - rssi_of(o.sender.address, rx.address) < self.capture_db
+                                              for o in overlapping if o.sender is not rx)):
                 stats.collided += 1
                 continue
             if self.loss.lost((src, rx.address), self.rng):
