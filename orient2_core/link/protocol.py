@@ -335,9 +335,8 @@ class Orientation(Payload):
 
     def pack(self) -> bytes:
         if self.compact:
-            packed = pack_smallest_three(self.q_int16)
             t = self.sample_time_us & ((1 << _COMPACT_TIME_BITS) - 1)
-            return packed.to_bytes(6, "little") + _pack_struct("<I", t)[:3]
+            return (pack_smallest_three(self.q_int16) | t << 48).to_bytes(9, "little")  # 6 bytes, then 3
         return _pack_struct("<4hI", *self.q_int16, wrap32(self.sample_time_us))
 
     @classmethod
@@ -929,6 +928,8 @@ class Packet:
 
 _HEADER_FIELDS = ((_F_SRC, "src", "B"), (_F_DST, "dst", "B"), (_F_SEQ, "seq", "B"), (_F_TIME, "time_us", "I"))
 _HEADER_UNPACK = tuple((bit, name, "<" + code, struct.calcsize(code)) for bit, name, code in _HEADER_FIELDS)
+#: the header's struct format for each combination of the src/dst/seq/time flags (flags and type byte first)
+_HEADER_FORMATS = ["<BB" + "".join(code for bit, _, code in _HEADER_FIELDS if flags & bit) for flags in range(16)]
 
 
 def encode(packet: Packet) -> bytes:
@@ -936,15 +937,19 @@ def encode(packet: Packet) -> bytes:
     if not isinstance(packet.payload, Payload):
         raise ProtocolError(f"payload must be a protocol Payload, not {type(packet.payload).__name__}")
     body = packet.payload.pack()
-    flags, fmt, values = 0, "<BB", []
-    for bit, name, code in _HEADER_FIELDS:
-        value = getattr(packet, name)
-        if value is not None:
-            if name == "time_us":
-                value = wrap32(value)
-            flags |= bit
-            fmt += code
-            values.append(value)
+    flags, values = 0, []
+    if packet.src is not None:
+        flags, values = _F_SRC, [packet.src]
+    if packet.dst is not None:
+        flags |= _F_DST
+        values.append(packet.dst)
+    if packet.seq is not None:
+        flags |= _F_SEQ
+        values.append(packet.seq)
+    if packet.time_us is not None:
+        flags |= _F_TIME
+        values.append(wrap32(packet.time_us))
+    fmt = _HEADER_FORMATS[flags]
     if packet.with_length:
         _check(len(body) <= 255, f"payload of {len(body)} bytes does not fit the length byte")
         flags |= _F_LEN
