@@ -24,15 +24,18 @@ class Clock:
     ppm: float = 0.0
     offset_s: float = 0.0
 
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "_rate", 1.0 + self.ppm * 1e-6)  # the MAC converts several times per packet
+
     @property
     def rate(self) -> float:
         """Local seconds per true second."""
-        return 1.0 + self.ppm * 1e-6
+        return self._rate
 
     def local(self, t_s: T) -> T:
         """The node's local time at true time ``t_s``."""
-        return self.offset_s + t_s * self.rate
+        return self.offset_s + t_s * self._rate
 
     def global_time(self, local_s: T) -> T:
         """The true time at which the node's clock reads ``local_s``."""
-        return (local_s - self.offset_s) / self.rate
+        return (local_s - self.offset_s) / self._rate

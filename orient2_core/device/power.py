@@ -284,6 +284,8 @@ class PowerState:
     _gauge_at: tuple[float, Any, float] | None = field(default=None, repr=False, compare=False)
     #: (mode, params, duty, the voltage-independent currents) of the last drain step
     _rails: tuple[Any, ...] | None = field(default=None, repr=False, compare=False)
+    #: (params, the charge at their cut-off voltage) of the last drain step
+    _cutoff: tuple[PowerParams, float] | None = field(default=None, repr=False, compare=False)
 
     @property
     def cell(self) -> LipoCell:
@@ -320,7 +322,10 @@ class PowerState:
             return events
         left = float(dt_s)
         cap_mas = self.params.capacity_mah * 3600.0
-        cutoff_charge = charge_at_voltage(self.params.cutoff_v)
+        cutoff = self._cutoff
+        if cutoff is None or cutoff[0] is not self.params:
+            cutoff = self._cutoff = (self.params, charge_at_voltage(self.params.cutoff_v))
+        cutoff_charge = cutoff[1]
         while left > 0.0:
             i = self.current_ma
             step = min(left, _STEP_CHARGE * cap_mas / max(i, 1e-9))
