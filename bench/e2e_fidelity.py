@@ -1,10 +1,10 @@
 """End-to-end fidelity: simulate → capture → bake every clip of a folder, compared with the clip frame by frame.
 
 Per clip: the simulated subject (``orient2_core.sim.simulation.simulate_take``: 15 devices on the suggested layout,
-datasheet sensor noise, ``--loss`` radio packet loss, the emulated basestation on a pty, the host through pyserial)
-records a take; it is baked at the clip's own rate (frames one for one) and compared with the source. In the same
-run, from the very raw sensor samples the devices' firmware filtered, two baselines go through the same stance
-calibration and bake:
+datasheet sensor noise, ``--loss`` radio packet loss, the emulated basestation on a pty in a process of its own, the
+host through pyserial) records a take; it is baked at the clip's own rate (frames one for one) and compared with the
+source. In the same run, from the very raw sensor samples the devices' firmware filtered, two baselines go through the
+same stance calibration and bake:
 
 - **gyro only**: the gyros integrated from the first sample's accelerometer/magnetometer orientation
   (``FilterParams.paper(gain_k=0)``: no correction at all afterwards);

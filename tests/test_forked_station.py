@@ -75,7 +75,8 @@ def test_forked_station_reports_a_failing_final_and_ends_on_a_host_error():
 @pytest.mark.parametrize("how", ["SIGKILL", "SIGINT"])
 def test_the_child_dies_with_its_parent(how):
     """A parent killed outright (no clean-up at all) or interrupted by Ctrl-C leaves no emulator behind."""
-    script = ("import sys, time\n"
+    script = ("import signal, sys, time\n"
+              "signal.signal(signal.SIGINT, signal.default_int_handler)\n"  # as in a terminal, however we were started
               "from orient2_core.link.basestation import ForkedStation, simulated_network\n"
               "with ForkedStation(simulated_network(2), paced=False) as station:\n"
               "    print(station._proc.pid, flush=True)\n"
