@@ -1,10 +1,10 @@
 """End-to-end fidelity: simulate → capture → bake every clip of a folder, compared with the clip frame by frame.
 
 Per clip: the simulated subject (``orient2_core.sim.simulation.simulate_take``: 15 devices on the suggested layout,
-datasheet sensor noise, ``--loss`` radio packet loss, the emulated basestation on a pty, the host through pyserial)
-records a take; it is baked at the clip's own rate (frames one for one) and compared with the source. In the same
-run, from the very raw sensor samples the devices' firmware filtered, two baselines go through the same stance
-calibration and bake:
+datasheet sensor noise, ``--loss`` radio packet loss, the emulated basestation on a pty in a process of its own, the
+host through pyserial) records a take; it is baked at the clip's own rate (frames one for one) and compared with the
+source. In the same run, from the very raw sensor samples the devices' firmware filtered, two baselines go through the
+same stance calibration and bake:
 
 - **gyro only**: the gyros integrated from the first sample's accelerometer/magnetometer orientation
   (``FilterParams.paper(gain_k=0)``: no correction at all afterwards);
@@ -221,7 +221,7 @@ def saturation_recovery_s(clip: Animation, baked: Animation, mapping: Mapping, c
     out = []
     for k, (raw, dev) in enumerate(zip(raws, cap.devices, strict=True)):
         g = dev.calibration.gyro.to_units(raw.gyro)
-        railed = np.abs(g).max(axis=1) >= RAILED * dev.sensors.gyro.full_scale
+        railed = np.abs(g).max(axis=1) >= RAILED * dev.gyro_full_scale_rad_s
         railed &= raw.t_s >= cap.clip_start_s
         t = raw.t_s[railed]
         if t.size == 0:
@@ -285,7 +285,7 @@ def run_clip(path: Path, loss: float, seed: int, workdir: Path) -> dict:
     rows["+ reference, unstamped"] = {**fidelity(clip, estimated.animation, cap.mapping).as_dict(),
                                       **motion_metrics(clip, estimated.animation, soles, steps, torso)}
     stance = stance_pose(clip.skeleton, clip, 0)
-    raws = [d.raw_samples() for d in cap.devices]
+    raws = [d.raw for d in cap.devices]
     recovery = saturation_recovery_s(clip, baked, cap.mapping, cap, raws)
     for method in ("gyro only", "accel/mag only"):
         take = baseline_take(raws, cap, chain, method)
