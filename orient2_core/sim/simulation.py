@@ -45,6 +45,7 @@ from orient2_core.body.bake import journal_heading
 from orient2_core.body.mapping import Mapping, suggest_mapping
 from orient2_core.body.stance import Calibration, second_stance, stance_pose
 from orient2_core.body.take import TakeWriter, read_take
+from orient2_core.device.firmware import Device
 from orient2_core.device.motion import SUBJECT_HEIGHT_M, min_jerk
 from orient2_core.errors import LinkError, MappingError
 from orient2_core.formats.bvh import read_bvh
