@@ -15,8 +15,13 @@ __all__ = ["COMPILED", "njit"]
 
 try:
     from numba import njit
-except ImportError:  # pragma: no cover - exercised by tests/test_jit.py in a subprocess without numba
+except ImportError as exc:  # pragma: no cover - exercised by tests/test_jit.py in a subprocess without numba
     COMPILED = False
+    if exc.name != "numba":  # numba is there but broken (a missing dependency, a mismatched numpy): say so
+        import warnings
+
+        warnings.warn(f"numba is installed but cannot be imported ({exc}); the filter and sensor kernels run as "
+                      "plain Python, about a hundred times slower", RuntimeWarning, stacklevel=2)
 
     def njit(*args: Any, **_options: Any) -> Any:
         """Stand-in for ``numba.njit``: ``@njit`` and ``@njit(...)`` both return the function unchanged."""

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -46,3 +47,24 @@ def test_plain_python_fallback_matches_numba(tmp_path):
     assert compiled and not plain
     np.testing.assert_allclose(without, with_numba, rtol=0, atol=1e-12)
 
+
+
+def test_a_missing_numba_is_quiet_and_a_broken_one_is_reported(tmp_path):
+    """Without numba (Blender) the fallback is silent; a numba that is installed but fails to import (here one that
+    needs a module that is not there) still falls back, with a warning naming the cause, never silently 100x
+    slower."""
+    broken = tmp_path / "site" / "numba"
+    broken.mkdir(parents=True)
+    (broken / "__init__.py").write_text("import orient2_no_such_dependency\n")
+    probe = "from orient2_core import jit; print(jit.COMPILED)"
+    cases = {"missing": (["-c", "import sys; sys.modules['numba'] = None; " + probe], {}),
+             "broken": (["-c", probe], {"PYTHONPATH": f"{tmp_path / 'site'}:{REPO}"})}
+    out = {}
+    for name, (args, env) in cases.items():
+        res = subprocess.run([sys.executable, "-W", "always", *args], cwd=REPO, capture_output=True, text=True,
+                             check=True, stdin=subprocess.DEVNULL, env={**os.environ, **env})
+        out[name] = (res.stdout.strip(), res.stderr)
+    assert out["missing"] == ("False", "")
+    assert out["broken"][0] == "False"
+    assert "numba is installed but cannot be imported" in out["broken"][1]
+    assert "orient2_no_such_dependency" in out["broken"][1]

@@ -78,7 +78,8 @@ import sys
 class _Blocked:
     def find_spec(self, name, path=None, target=None):
         if name.split(".")[0] in ("scipy", "numba"):
-            raise ModuleNotFoundError(f"No module named {name!r} (blocked: Blender's Python has no scipy or numba)")
+            raise ModuleNotFoundError(f"No module named {name!r} (blocked: Blender's Python has no scipy or numba)",
+                                      name=name)
         return None
 
 
