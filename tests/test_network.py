@@ -155,9 +155,27 @@ def test_a_second_capture_after_stop_starts_clean(station):
         for ids in ([1, 2], [4]):
             net.start(ids, 64.0)
             frames = list(net.frames(seconds=0.4))
-            net.stop()  # reads statuses while the stop syncs still go out: the basestation holds them
+            stats = net.stop()  # reads statuses while the stop syncs still go out: the basestation holds them
             assert frames[0].number == 0 and frames[0].devices == tuple(ids)
             assert all(f.present.all() for f in frames[2:])
+            # a loaded host reads the capture's last frames after the window: they wait in the queue, and only them
+            frames += net.frames(seconds=0)
+            assert [f.number for f in frames] == list(range(stats.frames_expected))
+            assert {f.devices for f in frames} == {tuple(ids)}
+
+
+def test_start_discards_the_unread_frames_of_the_capture_before(station):
+    with Network.open(station.path) as net:
+        six_frames = threading.Event()
+        net.add_callback(lambda f: f.number >= 5 and six_frames.set())
+        net.start([1, 2], 64.0)
+        assert six_frames.wait(timeout=30)
+        net.stop(read_status=False)
+        assert net.queue.qsize() >= 6  # nobody read them
+        net.start([4], 64.0)
+        first = next(net.frames())
+        net.stop(read_status=False)
+    assert first.number == 0 and first.devices == (4,)
 
 
 def test_calibration_upload_reaches_a_firmware_device(tmp_path: Path):

@@ -17,9 +17,10 @@ Use::
 
 Threads: one background reader thread decodes the serial stream. Frames go, in order, to ``net.queue`` (a
 thread-safe :class:`queue.Queue`, unbounded so no frame is dropped; a UI thread drains it, e.g. Blender's main-thread
-timer) and to the callbacks registered with :meth:`Network.add_callback` (called on the reader thread, so keep them
-short). Command answers are matched to requests by the packet sequence number; commands from several threads are
-serialised, and :meth:`Network.stats` may be read from any thread.
+timer; :meth:`Network.start` empties it, so it holds one capture's frames) and to the callbacks registered with
+:meth:`Network.add_callback` (called on the reader thread, so keep them short). Command answers are matched to
+requests by the packet sequence number; commands from several threads are serialised, and :meth:`Network.stats` may
+be read from any thread.
 
 Frames: the basestation sends one :class:`protocol.FrameSamples` per TDMA frame. A frame number that never arrives (a
 serial packet destroyed by line noise) is delivered as a frame with every device missing, so consumers see every
@@ -868,7 +869,11 @@ class Network(QueuedSource):
     # ----------------------------------------------------------------------------------------------- capture
 
     def start(self, devices: Iterable[int], rate_hz: float = 64.0, slot_us: int = 0) -> None:
-        """Start a TDMA capture of ``devices`` (in slot order) at ``rate_hz``; frames then flow to the queue."""
+        """Start a TDMA capture of ``devices`` (in slot order) at ``rate_hz``; frames then flow to the queue.
+
+        The queue starts empty: frames of an earlier capture still in it are discarded, so what :meth:`frames` and
+        :attr:`queue` hand out next is this capture, from its frame 0 (the tail of a capture that arrived after its
+        consumer stopped reading is still there after :meth:`stop`: read it before starting the next one)."""
         devices = tuple(int(d) for d in devices)
         if not devices or len(set(devices)) != len(devices):
             raise LinkError(f"a capture needs distinct device addresses, got {devices}")
@@ -878,6 +883,11 @@ class Network(QueuedSource):
             raise LinkError("a capture is already running; stop it first")
         # whatever an earlier host left running (killed before its stop) ends first; a no-op when idle
         self._request(protocol.StopCapture(), None, protocol.Ack)
+        # nothing adds frames while no capture is set, and the basestation sent every frame of the last one
+        # before its stop's Ack, so what is queued now belongs to an earlier capture
+        with contextlib.suppress(queue.Empty):
+            while True:
+                self.queue.get_nowait()
         capture = _Capture(devices, float(rate_hz), 0.0)
         self._capture = capture  # before the request, so no early frame is dropped
         self._sync_misses = None
