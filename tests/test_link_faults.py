@@ -49,34 +49,43 @@ def test_garbage_on_the_serial_line_resyncs_within_one_frame():
     bursts = [rng.integers(0, 256, size=n, dtype=np.uint8).tobytes() for n in (1, 7, 64, 300, 2000)]
     bursts.append(b"\x00" * 50 + b"\xff" * 50)
     bursts = [b for b in bursts for _ in (0, 1)]  # each twice: between packets, then inside one
-    injected = []
-
-    with Basestation(simulated_network(6, seed=4)) as station:
-        def during(net, t_s):
-            k = len(injected)
-            if k < len(bursts) and t_s > 0.15 * (k + 1):
-                # toward the host, alternately between two packets and into the middle of one
-                station.inject_garbage(bursts[k], into_packet=k % 2 == 1)
-                if k % 2 == 0:
-                    net._serial.write(bursts[k])  # and toward the basestation
-                injected.append(t_s)
-
-        frames, stats = capture(station, 2.5, during=during)
+    spacing = 10  # frames read between two bursts
+    frames: list = []
+    with Basestation(simulated_network(6, seed=4)) as station, Network.open(station.path) as net:
+        net.start(range(1, 7), rate_hz=RATE_HZ)
+        injected, next_at = 0, spacing
+        # Bursts are paced by frames read, not by the wall clock, and one into a packet waits for the one before it
+        # to have gone out (else the second would replace the first unsent): which frame each hit the emulator says.
+        for f in net.frames(seconds=60.0):  # a bound only: the capture ends once the last burst's frame is read
+            frames.append(f)
+            if len(frames) < next_at or len(station.noised_frames) < injected // 2:
+                continue
+            if injected == len(bursts):
+                if len(frames) > station.noised_frames[-1] + 1:
+                    break
+                continue
+            # toward the host, alternately between two packets and into the middle of one
+            station.inject_garbage(bursts[injected], into_packet=injected % 2 == 1)
+            if injected % 2 == 0:
+                with net._write_lock:  # and toward the basestation, between the host's own packets
+                    net._serial.write(bursts[injected])
+            injected += 1
+            next_at = len(frames) + spacing
+        stats = net.stop()
         assert station._decoder.stats.discarded_bytes > 0  # the basestation skipped the garbage it got
-    assert len(injected) == len(bursts)
+    assert injected == len(bursts)
     numbers = [f.number for f in frames]
     assert numbers == list(range(len(frames)))  # every frame number once, in order (lost ones filled in)
-    lost = [f for f in frames if not f.received]
     # garbage between packets costs nothing; garbage inside a packet costs that packet only (a frame marked lost)
-    assert len(lost) == len(bursts) // 2
+    lost = [f for f in frames if not f.received]
+    assert [f.number for f in lost] == station.noised_frames and len(lost) == len(bursts) // 2
     assert stats.frames_received == stats.frames_expected - len(lost)
     assert all(f.missing == f.devices and np.isnan(f.quat).all() for f in lost)
-    assert assert_frames_exact(frames) > 0.95 * 6 * len(frames)  # never wrong data
+    # never wrong data, and nothing else missing (a device may miss the first frame or two while it syncs)
+    assert assert_frames_exact(frames) >= 6 * (len(frames) - len(lost) - 2)
     assert stats.serial["discarded_bytes"] > 0
     # the line resynchronised: the frame right after every burst arrived
-    for t_s in injected:
-        after = [f for f in frames if f.frame_time_s > frames[0].frame_time_s + t_s + 2 / RATE_HZ]
-        assert after and after[0].received
+    assert all(frames[f.number + 1].received for f in lost)
 
 
 @pytest.mark.parametrize("loss, burst_len, low, high", [(0.05, 1.0, 0.03, 0.09), (0.20, 8.0, 0.12, 0.40)],

@@ -378,6 +378,7 @@ class Basestation:
         self._decoder = P.StreamDecoder()
         self._out = bytearray()
         self._noise = b""  # fault hook: bytes to splice into the next frame sent
+        self.noised_frames: list[int] = []  # the frame numbers (FrameSamples.frame) that hook spliced bytes into
         self._calls: queue.Queue[Callable[[], None]] = queue.Queue()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -459,7 +460,9 @@ class Basestation:
     def inject_garbage(self, data: bytes, *, into_packet: bool = False) -> None:
         """Write raw bytes on the serial line toward the host: between two packets, or (``into_packet``) into the
         middle of the next frame sent (FrameSamples: the packet whose loss the host counts), as line noise hitting it
-        would. (Not whichever packet comes next: that may be the Ack of a keep-alive the host happened to send.)"""
+        would (its number then goes to :attr:`noised_frames`; bytes given again before that frame went out replace
+        the earlier ones). (Not whichever packet comes next: that may be the Ack of a keep-alive the host happened to
+        send.)"""
         if into_packet:
             self.call_soon(lambda: setattr(self, "_noise", bytes(data)))
         else:
@@ -562,6 +565,7 @@ class Basestation:
         data = P.encode_frame(P.Packet(payload, src=src, seq=seq, time_us=time_us))
         if self._noise and isinstance(payload, P.FrameSamples):
             data, self._noise = data[: len(data) // 2] + self._noise + data[len(data) // 2 :], b""
+            self.noised_frames.append(payload.frame)
         self._write(data)
 
     def _nack(self, packet: P.Packet, reason: str) -> None:
