@@ -8,6 +8,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -226,15 +227,37 @@ def test_motion_devices_are_factory_calibrated_and_keep_a_persisted_eeprom(tmp_p
     np.testing.assert_array_equal(again.calibration.gyro.offset_counts, measured.gyro.offset_counts)
 
 
+def loop_turns(station: Basestation, n: int) -> None:
+    """Return once the basestation's serve loop has run ``n`` more turns (each ends with its simulation step)."""
+    for _ in range(n + 1):  # the first call may still run in the turn under way
+        done = threading.Event()
+        station.call_soon(done.set)
+        assert done.wait(timeout=30.0), "the serve loop stopped turning"
+
+
+def wait_until_held(station: Basestation, timeout_s: float = 60.0) -> float:
+    """Simulated time once an un-paced basestation stands still: serial output backed up and no simulation step
+    for several loop turns (how soon depends on how much the pty takes and on the machine's load)."""
+    deadline = time.monotonic() + timeout_s  # a bound only
+    while time.monotonic() < deadline:
+        now_s = station.net.now
+        loop_turns(station, 3)
+        if station._out and station.net.now == now_s:
+            return now_s
+    raise AssertionError(f"the simulation did not stop in {timeout_s:g} s with nobody reading")
+
+
 def test_unpaced_basestation_runs_ahead_of_the_wall_clock_only_as_fast_as_the_host_reads():
     """paced=False: simulated time runs far faster than real time while the host reads; a host that stops reading
     holds the simulation back (the serial output is not drained) and loses nothing."""
     with Basestation(simulated_network(15, seed=3), paced=False) as station, Network.open(station.path) as net:
         assert [d.address for d in net.discover()] == list(range(1, 16))
-        net.start(range(1, 16), rate_hz=64.0)
         t0 = time.monotonic()
+        net.start(range(1, 16), rate_hz=64.0)
         frames = list(itertools.islice(net.frames(timeout_s=5.0), 20 * 64))  # 20 s of capture
-        assert time.monotonic() - t0 < 10.0  # ≥ 2x real time even on a loaded machine
+        # frames from the future: paced, the last could not be out before 20 s of wall time since the start (how
+        # much faster un-paced runs is measured in bench/README.md, "Simulation speed"; a loaded machine slows it)
+        assert time.monotonic() - t0 < frames[-1].frame_time_s
         net.stop(read_status=False)
     assert [f.number for f in frames] == list(range(len(frames)))
     assert assert_frames_exact(frames) == 15 * len(frames)
@@ -242,12 +265,11 @@ def test_unpaced_basestation_runs_ahead_of_the_wall_clock_only_as_fast_as_the_ho
     with Basestation(simulated_network(15, seed=3), paced=False, host_timeout_s=60.0) as station, \
             serial.Serial(station.path, timeout=0.02) as port:
         port.write(P.encode_frame(P.Packet(P.StartCapture(tuple(range(1, 16)), 64.0), seq=1)))
-        time.sleep(1.0)  # nobody reads: the pty fills, then the simulation waits
-        held_s = station.net.now
-        time.sleep(1.0)
+        held_s = wait_until_held(station)  # nobody reads: the pty fills, then the simulation waits
+        time.sleep(1.0)  # however long the host is away
         assert station.net.now - held_s < 0.2 and held_s < 60.0
-        got = read_packets(port, P.StreamDecoder(),
-                           lambda g: sum(isinstance(p.payload, P.FrameSamples) for p in g) >= 3000, timeout_s=30.0)
+        got = read_packets(port, P.StreamDecoder(),  # 47 s of capture: far more than the pty held; a bound only
+                           lambda g: sum(isinstance(p.payload, P.FrameSamples) for p in g) >= 3000, timeout_s=120.0)
         assert station.stats["dropped_bytes"] == 0 and station.stats["max_lag_ms"] == 0.0
     numbers = [p.payload.frame for p in got if isinstance(p.payload, P.FrameSamples)]
     assert numbers[:3000] == list(range(3000))  # every frame, in order, none lost while the host was away
