@@ -96,6 +96,7 @@ def _capture_across_the_wrap(compact: bool, seconds: float = 4.0):
         link.start([1, 2, 3, 4], RATE_HZ)
         frames = list(link.frames(seconds=seconds))
         stats = link.stop(read_status=False)
+        frames += link.frames(seconds=0)  # the last frames a loaded host reads after the window
     return start_us, frames, stats
 
 
@@ -121,7 +122,9 @@ def test_a_real_time_capture_on_the_pty_crosses_the_u32_wrap_losing_and_reorderi
             assert np.all(np.any([np.all(c == got, axis=1) for c in candidates], axis=0))
     latency = stats.latency_ms
     assert stats.clock_sync_rtt_ms is not None and 0 <= stats.clock_sync_rtt_ms <= 20
-    assert 0 < latency["p50"] < 40 and latency["max"] < 250, latency  # the clock mapping held across the wrap
+    # the clock mapping held across the wrap (a wrap taken wrongly is 71.6 minutes off); no frame waits longer than
+    # the host's silence the basestation tolerates (the reader thread that hands frames out also keeps it alive)
+    assert 0 < latency["p50"] < 40 and latency["max"] < P.HOST_TIMEOUT_S * 1e3, latency
     assert stats.frames_expected == stats.frames_received == len(frames)
 
 
@@ -168,7 +171,8 @@ def test_the_emulator_cli_starts_its_clocks_where_asked_and_a_stream_crosses_the
     assert run.returncode == 0, run.stderr
     stats = json.loads(run.stdout)
     assert stats["frames_expected"] == stats["frames_received"] >= 2.5 * RATE_HZ and stats["loss_fraction"] == 0
-    assert 0 < stats["latency_ms"]["p50"] < 40 and stats["latency_ms"]["max"] < 250, stats["latency_ms"]
+    assert 0 < stats["latency_ms"]["p50"] < 40 and stats["latency_ms"]["max"] < P.HOST_TIMEOUT_S * 1e3, \
+        stats["latency_ms"]
     bad = subprocess.run([sys.executable, "-m", "orient2_core.cli", "basestation", "--simulate", "1",
                           "--clock-start-us", str(WRAP_US)], cwd=REPO, capture_output=True, text=True, timeout=30)
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1  # past the u32: refused in one line
