@@ -29,6 +29,7 @@ def capture(station: Basestation, seconds: float, ids=range(1, 7), during=None) 
             if during is not None:
                 during(net, time.monotonic() - t0)
         stats = net.stop()
+        frames += net.frames(seconds=0)  # the last frames a loaded host reads after the window: all the stats count
     return frames, stats
 
 
