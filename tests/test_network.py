@@ -109,34 +109,51 @@ def test_queue_and_callbacks_see_every_frame_in_order(station):
     assert 0 < stats.clock_sync_rtt_ms < 1000
 
 
-def start_and_vanish(path: str, devices=(1, 2)) -> None:
-    """A host that starts a capture and disappears without a word (killed): raw bytes, no Network."""
+def start_and_vanish(path: str, devices=(1, 2)) -> float:
+    """A host that starts a capture and disappears without a word (killed): raw bytes, no Network. Returns once
+    the start is acknowledged (the capture runs), with the host time just before the start was sent."""
     import serial
 
     from orient2_core.link import protocol as P
 
+    decoder, acked = P.StreamDecoder(), False
     with serial.Serial(path, timeout=0.05) as port:
+        sent_s = time.monotonic()
         port.write(P.encode_frame(P.Packet(P.StartCapture(devices, 64.0), seq=77)))
-        port.read(64)
+        deadline = sent_s + 30.0  # a bound only
+        while not acked and time.monotonic() < deadline:
+            acked = any(isinstance(p.payload, P.Ack) and p.seq == 77 for p in decoder.feed(port.read(64)))
+    assert acked, "the basestation did not acknowledge the start"
+    return sent_s
+
+
+def wait_until(condition, timeout_s: float = 30.0) -> bool:
+    """Poll ``condition()`` until it holds (True) or ``timeout_s`` passed (False): a bound, not a pace."""
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.01)
+    return True
 
 
 def test_a_new_host_stops_a_capture_left_running_and_discovers(station):
     start_and_vanish(station.path)
-    time.sleep(0.2)
     assert station.net.base.capturing
     t0 = time.monotonic()
     with Network.open(station.path) as second:  # within the watchdog's time: discovery stops the stale capture
         assert [d.address for d in second.discover()] == [1, 2, 3, 4, 5]
         assert second.stale_capture_stopped
-    assert time.monotonic() - t0 < 1.0
+    assert time.monotonic() - t0 < P_HOST_TIMEOUT_S  # it did not wait for the watchdog
+    assert station.stats["host_timeouts"] == 0
 
 
 def test_the_basestation_watchdog_ends_a_capture_whose_host_fell_silent(station):
-    start_and_vanish(station.path)
-    time.sleep(0.3)
+    sent_s = start_and_vanish(station.path)
     assert station.net.base.capturing
-    time.sleep(P_HOST_TIMEOUT_S + 0.3)
-    assert not station.net.base.capturing and station.stats["host_timeouts"] == 1
+    assert wait_until(lambda: not station.net.base.capturing)
+    assert time.monotonic() - sent_s >= P_HOST_TIMEOUT_S  # not before the host was silent that long
+    assert station.stats["host_timeouts"] == 1
 
 
 def test_keepalives_hold_a_quiet_capture_and_closing_stops_it(station):
@@ -146,8 +163,8 @@ def test_keepalives_hold_a_quiet_capture_and_closing_stops_it(station):
         assert station.net.base.capturing and station.stats["host_timeouts"] == 0
         stats = net.stats()
         assert stats.clock_sync_rtt_ms is not None and 0 <= stats.clock_sync_rtt_ms < 20
-    time.sleep(0.3)
-    assert not station.net.base.capturing  # close() told the basestation to stop
+    assert wait_until(lambda: not station.net.base.capturing)
+    assert station.stats["host_timeouts"] == 0  # close() told the basestation to stop, not its watchdog
 
 
 def test_a_second_capture_after_stop_starts_clean(station):
