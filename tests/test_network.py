@@ -268,38 +268,39 @@ def test_commands_from_several_threads_each_get_their_own_answer(station):
     assert results == {d: [d] * 15 for d in (1, 2, 3)}
 
 
+def stream_cli(path: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "orient2_core.cli", "stream", "--port", path, "--seconds", "60",
+                             "--json", "--quiet"], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            stdin=subprocess.DEVNULL)
+
+
 def test_stream_cli_ctrl_c_stops_the_capture_and_still_reports():
-    proc, path = start_cli("--simulate", "2")
-    try:
-        stream = subprocess.Popen([sys.executable, "-m", "orient2_core.cli", "stream", "--port", path, "--seconds",
-                                   "60", "--json", "--quiet"], cwd=REPO, stdout=subprocess.PIPE,
-                                  stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL)
-        time.sleep(3.0)
-        stream.send_signal(signal.SIGINT)
-        out, err = stream.communicate(timeout=30)
+    with Basestation(simulated_network(2)) as station:
+        stream = stream_cli(station.path)
+        try:  # however long the interpreter takes to start: interrupted once its capture is under way
+            assert wait_until(lambda: station.stats["frames_sent"] > 64, timeout_s=60.0), "no capture"
+            stream.send_signal(signal.SIGINT)
+            out, err = stream.communicate(timeout=30)
+        finally:
+            if stream.poll() is None:
+                stream.kill()
         assert stream.returncode == 130, err
         report = json.loads(out)
         assert report["frames_received"] == report["frames_expected"] > 20
-        with Network.open(path) as net:  # the capture was stopped: the network answers discovery again
+        with Network.open(station.path) as net:  # the capture was stopped: the network answers discovery again
             assert [d.address for d in net.discover()] == [1, 2]
-    finally:
-        proc.terminate()
-        proc.wait(timeout=10)
 
 
 def test_stream_cli_reports_what_arrived_when_the_basestation_vanishes():
-    proc, path = start_cli("--simulate", "2")
-    stream = subprocess.Popen([sys.executable, "-m", "orient2_core.cli", "stream", "--port", path, "--seconds", "60",
-                               "--json", "--quiet"], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                              text=True, stdin=subprocess.DEVNULL)
-    try:
-        time.sleep(3.0)
-        proc.terminate()  # the emulator goes away under the host
-        out, err = stream.communicate(timeout=30)
-    finally:
-        proc.wait(timeout=10)
-        if stream.poll() is None:
-            stream.kill()
+    with Basestation(simulated_network(2)) as station:
+        stream = stream_cli(station.path)
+        try:
+            assert wait_until(lambda: station.stats["frames_sent"] > 64, timeout_s=60.0), "no capture"
+            station.close()  # the emulator goes away under the host
+            out, err = stream.communicate(timeout=30)
+        finally:
+            if stream.poll() is None:
+                stream.kill()
     assert stream.returncode == 1
     assert err.strip().splitlines()[-1].startswith("orient2: error: serial link to")
     assert json.loads(out)["frames_received"] > 20  # the frames that did arrive are reported
