@@ -13,19 +13,28 @@ import time
 import pytest
 from test_basestation import REPO, start_cli
 
+from orient2_core.link.basestation import Basestation, simulated_network
+
 
 def orient2(*args: str, **kw) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "orient2_core.cli", *args], cwd=REPO, stdin=subprocess.DEVNULL,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
 
 
+def streaming(base: Basestation, stream: subprocess.Popen, timeout_s: float = 60.0) -> bool:
+    """Wait until ``stream``'s capture is under way on ``base`` (however long its interpreter took to start)."""
+    deadline = time.monotonic() + timeout_s  # a bound only
+    while base.stats["frames_sent"] < 64 and stream.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    return base.stats["frames_sent"] >= 64 and stream.poll() is None
+
+
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM], ids=["kill-9", "SIGTERM"])
 def test_a_killed_streaming_host_leaves_every_device_listable_within_5_s(sig):
-    base, path = start_cli("--simulate", "6", "--seed", "5")
-    try:
+    with Basestation(simulated_network(6, seed=5)) as base:
+        path = base.path
         stream = orient2("stream", "--port", path, "--seconds", "60", "--quiet")
-        time.sleep(3.0)  # discovered, started, streaming
-        assert stream.poll() is None, stream.stderr.read()
+        assert streaming(base, stream)  # discovered, started, streaming
         stream.send_signal(sig)
         stream.wait(timeout=10)
         t0 = time.monotonic()
@@ -36,16 +45,13 @@ def test_a_killed_streaming_host_leaves_every_device_listable_within_5_s(sig):
         rows = [line.split()[0] for line in devices.stdout.splitlines()[1:]]
         assert rows == ["1", "2", "3", "4", "5", "6"]
         assert took_s < 5.0, took_s
-    finally:
-        base.send_signal(signal.SIGINT)
-        base.wait(timeout=10)
 
 
 def test_a_second_command_on_a_busy_port_is_refused_at_once_and_costs_the_capture_nothing():
-    base, path = start_cli("--simulate", "6", "--seed", "6")
-    try:
-        stream = orient2("stream", "--port", path, "--seconds", "6", "--quiet", "--json")
-        time.sleep(2.5)
+    with Basestation(simulated_network(6, seed=6)) as base:
+        path = base.path
+        stream = orient2("stream", "--port", path, "--seconds", "60", "--quiet", "--json")  # until Ctrl-C below
+        assert streaming(base, stream)  # the port is the stream's
         for args in (["devices"], ["stream", "--seconds", "1"]):
             t0 = time.monotonic()
             second = subprocess.run([sys.executable, "-m", "orient2_core.cli", *args, "--port", path], cwd=REPO,
@@ -62,14 +68,13 @@ def test_a_second_command_on_a_busy_port_is_refused_at_once_and_costs_the_captur
                                     capture_output=True, text=True, timeout=30)
             assert second.stdout.split() == ["1", "False"], (second.stdout, second.stderr)
             assert "busy" in second.stderr, second.stderr
+        assert stream.poll() is None  # streaming all along
+        stream.send_signal(signal.SIGINT)
         out, err = stream.communicate(timeout=30)
-        assert stream.returncode == 0, err
+        assert stream.returncode == 130, err
         stats = json.loads(out)
-        assert stats["frames_expected"] >= 5 * 64 and stats["frames_received"] == stats["frames_expected"]
+        assert stats["frames_expected"] >= 64 and stats["frames_received"] == stats["frames_expected"]
         assert stats["loss_fraction"] == 0.0
-    finally:
-        base.send_signal(signal.SIGINT)
-        base.wait(timeout=10)
 
 
 def test_two_records_started_together_one_records_the_other_is_refused_in_one_line(tmp_path):
