@@ -1,5 +1,6 @@
-"""Absurd arguments are refused up front: one line on stderr, a non-zero exit, in well under 5 s and 500 MB (each
-run in its own process, its peak RSS measured), and nothing written."""
+"""Absurd arguments are refused up front: one line on stderr, a non-zero exit, in well under 5 s of CPU time and
+500 MB (each run in its own process, its CPU time and peak RSS measured: what the refusal cost, however loaded the
+machine is; wall time only bounds a hang), and nothing written."""
 
 from __future__ import annotations
 
@@ -22,8 +23,9 @@ t0 = time.monotonic()
 run = subprocess.run([sys.executable, "-m", "orient2_core.cli", *sys.argv[1:]], capture_output=True, text=True,
                      stdin=subprocess.DEVNULL)
 took = time.monotonic() - t0
-peak_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
-sys.stdout.write(f"{run.returncode} {took:.3f} {peak_mb:.1f}\\n")
+usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+cpu_s, peak_mb = usage.ru_utime + usage.ru_stime, usage.ru_maxrss / 1024
+sys.stdout.write(f"{run.returncode} {cpu_s:.3f} {took:.3f} {peak_mb:.1f}\\n")
 sys.stdout.write(run.stderr)
 """
 
@@ -33,9 +35,10 @@ def refused(*args: str) -> str:
     run = subprocess.run([sys.executable, "-c", _MEASURE, *args], cwd=REPO, capture_output=True, text=True,
                          timeout=60)
     head, *lines = run.stdout.splitlines()
-    rc, took_s, peak_mb = head.split()
+    rc, cpu_s, took_s, peak_mb = head.split()
     assert int(rc) != 0, (args, lines)
-    assert float(took_s) < 5.0 and float(peak_mb) < 500.0, (args, took_s, peak_mb)
+    assert float(cpu_s) < 5.0 and float(peak_mb) < 500.0, (args, cpu_s, peak_mb)
+    assert float(took_s) < 30.0, (args, took_s)  # a bound on a hang only
     assert len(lines) == 1, (args, lines)
     return lines[0]
 
