@@ -3,6 +3,7 @@ held samples, piecewise re-calibration, re-baking with another mapping, the CLI,
 
 from __future__ import annotations
 
+import os
 import time
 from pathlib import Path
 
@@ -249,8 +250,10 @@ def test_bake_speed_scales_to_an_hour_within_a_minute(tmp_path):
         for k in range(0, n, 640):
             w.append_frames(np.arange(k, k + 640), t[k:k + 640], np.repeat(t[k:k + 640, None], 15, 1), q[k:k + 640])
         w.add_calibration(calibrate(sk, mapping, quat.decode_int16(q[:64])))
-    start = time.perf_counter()
+    start, start_cpu = time.perf_counter(), time.process_time()
     result, _ = bake_file(path, tmp_path / "long.bvh", fps=60.0)
-    elapsed = time.perf_counter() - start
+    elapsed, cpu_s = time.perf_counter() - start, time.process_time() - start_cpu
+    print(f"\nbaking 5 minutes: {elapsed:.2f} s wall, {cpu_s:.2f} s CPU, load {os.getloadavg()[0]:.1f}")
     assert result.animation.n_frames == int(np.floor(t[-1] * 60 + 1e-6)) + 1
-    assert elapsed < 2 * 60.0 / 12, f"baking 5 minutes took {elapsed:.1f} s"
+    # the process's CPU time: what the bake costs, however loaded the machine (its wall time goes to the report)
+    assert cpu_s < 2 * 60.0 / 12, f"baking 5 minutes took {cpu_s:.1f} s of CPU"
