@@ -268,7 +268,9 @@ def test_devices_sleep_wake_commands_and_charge_option(tmp_path):
         out = subprocess.run([*cli, "wake", "--port", port, "--devices", "2"], capture_output=True, text=True,
                              timeout=60, cwd=ROOT, check=True).stdout
         ms = int(re.search(r"device 2: awake after (\d+) ms", out).group(1))
-        assert ms <= 300 + 100
+        # its polling interval plus a round trip through two processes, which a loaded machine stretches (the
+        # interval itself is checked on the in-process pty above): a bound that catches a missed wake only
+        assert 0 < ms <= 300 + 1000
     finally:
         emulator.terminate()
         emulator.wait(timeout=20)
