@@ -426,3 +426,27 @@ def test_missing_bundles_are_lost_frames_in_the_radios_statistics(clip):
     assert stats.rate_hz == pytest.approx(RATE_HZ, rel=0.02)
     times = np.array([f.frame_time_s for f in got])
     np.testing.assert_allclose(np.diff(times), 1 / RATE_HZ, atol=1e-5)  # the sender's clock, gaps filled evenly
+
+
+def test_bundles_held_up_by_a_stall_are_late_not_lost():
+    """A sender or this reader held up for 1.2 s on a loaded machine, then the backlog read at once: every bundle
+    keeps its place on the sender's clock (no lost frames made up); a sender clock that stays over 1 s behind
+    arrival for over a second (it paused) is re-anchored, the pause then a gap of lost frames."""
+    bones = {"Hips": (np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]))}
+
+    def run(arrivals: list[float]) -> list:
+        capture = vmc._VmcCapture((vmc.DEVICE_IDS["Hips"],), RATE_HZ)
+        out = []
+        for i, a in enumerate(arrivals):
+            out += capture.frames_from(vmc.VmcBones(bones, None, i / RATE_HZ), capture.started_host_s + a)
+        return out
+
+    on_time = [i / RATE_HZ for i in range(200)]
+    stalled = on_time[:64] + [2.2 + k * 1e-3 for k in range(64)] + on_time[128:]  # bundles 64-127 held up 1.2 s
+    frames = run(stalled)
+    assert len(frames) == 200 and all(f.received for f in frames)
+    np.testing.assert_allclose(np.diff([f.frame_time_s for f in frames]), 1 / RATE_HZ, atol=1e-9)
+    paused = on_time[:64] + [a + 5.0 for a in on_time[64:]]  # the sender's clock stood still for 5 s
+    frames = run(paused)
+    lost = sum(not f.received for f in frames)
+    assert sum(f.received for f in frames) == 200 and lost == pytest.approx(5.0 * RATE_HZ, abs=2)

@@ -607,17 +607,27 @@ class _VmcCapture(_Capture):
         self.offset_s: float | None = None  # capture clock = sender time + offset
         self.last_time_s: float | None = None
         self.intervals: deque[float] = deque(maxlen=64)
+        self.behind_since_s: float | None = None  # arrival time since which bundles arrive over 1 s late
 
     def clock(self, sender_s: float | None, host_s: float) -> float:
         """The frame's time on the capture clock (0 at the start): the sender's clock while it runs steadily,
-        re-anchored to arrival when it is absent, goes back or jumps away from arrival by more than 1 s."""
+        re-anchored to arrival when it is absent, goes back, runs more than 1 s ahead of arrival, or stays more than
+        1 s behind it for over 1 s. Bundles that merely arrive late (a sender or this reader held up on a loaded
+        machine, the backlog then read at once) keep their times, so a stall is no loss."""
         arrival = host_s - self.started_host_s
         if sender_s is None:
             t = arrival
         else:
-            if self.offset_s is None or abs(sender_s + self.offset_s - arrival) > 1.0 or (
+            late_s = None if self.offset_s is None else arrival - (sender_s + self.offset_s)
+            if late_s is None or late_s <= 1.0:
+                self.behind_since_s = None
+            elif self.behind_since_s is None:
+                self.behind_since_s = arrival
+            if late_s is None or late_s < -1.0 or (
+                    self.behind_since_s is not None and arrival - self.behind_since_s > 1.0) or (
                     self.last_time_s is not None and sender_s + self.offset_s <= self.last_time_s):
                 self.offset_s = arrival - sender_s
+                self.behind_since_s = None
             t = sender_s + self.offset_s
         if self.last_time_s is not None and t <= self.last_time_s:
             t = self.last_time_s + 1e-6
