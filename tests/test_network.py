@@ -109,34 +109,51 @@ def test_queue_and_callbacks_see_every_frame_in_order(station):
     assert 0 < stats.clock_sync_rtt_ms < 1000
 
 
-def start_and_vanish(path: str, devices=(1, 2)) -> None:
-    """A host that starts a capture and disappears without a word (killed): raw bytes, no Network."""
+def start_and_vanish(path: str, devices=(1, 2)) -> float:
+    """A host that starts a capture and disappears without a word (killed): raw bytes, no Network. Returns once
+    the start is acknowledged (the capture runs), with the host time just before the start was sent."""
     import serial
 
     from orient2_core.link import protocol as P
 
+    decoder, acked = P.StreamDecoder(), False
     with serial.Serial(path, timeout=0.05) as port:
+        sent_s = time.monotonic()
         port.write(P.encode_frame(P.Packet(P.StartCapture(devices, 64.0), seq=77)))
-        port.read(64)
+        deadline = sent_s + 30.0  # a bound only
+        while not acked and time.monotonic() < deadline:
+            acked = any(isinstance(p.payload, P.Ack) and p.seq == 77 for p in decoder.feed(port.read(64)))
+    assert acked, "the basestation did not acknowledge the start"
+    return sent_s
+
+
+def wait_until(condition, timeout_s: float = 30.0) -> bool:
+    """Poll ``condition()`` until it holds (True) or ``timeout_s`` passed (False): a bound, not a pace."""
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.01)
+    return True
 
 
 def test_a_new_host_stops_a_capture_left_running_and_discovers(station):
     start_and_vanish(station.path)
-    time.sleep(0.2)
     assert station.net.base.capturing
     t0 = time.monotonic()
     with Network.open(station.path) as second:  # within the watchdog's time: discovery stops the stale capture
         assert [d.address for d in second.discover()] == [1, 2, 3, 4, 5]
         assert second.stale_capture_stopped
-    assert time.monotonic() - t0 < 1.0
+    assert time.monotonic() - t0 < P_HOST_TIMEOUT_S  # it did not wait for the watchdog
+    assert station.stats["host_timeouts"] == 0
 
 
 def test_the_basestation_watchdog_ends_a_capture_whose_host_fell_silent(station):
-    start_and_vanish(station.path)
-    time.sleep(0.3)
+    sent_s = start_and_vanish(station.path)
     assert station.net.base.capturing
-    time.sleep(P_HOST_TIMEOUT_S + 0.3)
-    assert not station.net.base.capturing and station.stats["host_timeouts"] == 1
+    assert wait_until(lambda: not station.net.base.capturing)
+    assert time.monotonic() - sent_s >= P_HOST_TIMEOUT_S  # not before the host was silent that long
+    assert station.stats["host_timeouts"] == 1
 
 
 def test_keepalives_hold_a_quiet_capture_and_closing_stops_it(station):
@@ -146,8 +163,8 @@ def test_keepalives_hold_a_quiet_capture_and_closing_stops_it(station):
         assert station.net.base.capturing and station.stats["host_timeouts"] == 0
         stats = net.stats()
         assert stats.clock_sync_rtt_ms is not None and 0 <= stats.clock_sync_rtt_ms < 20
-    time.sleep(0.3)
-    assert not station.net.base.capturing  # close() told the basestation to stop
+    assert wait_until(lambda: not station.net.base.capturing)
+    assert station.stats["host_timeouts"] == 0  # close() told the basestation to stop, not its watchdog
 
 
 def test_a_second_capture_after_stop_starts_clean(station):
@@ -155,9 +172,27 @@ def test_a_second_capture_after_stop_starts_clean(station):
         for ids in ([1, 2], [4]):
             net.start(ids, 64.0)
             frames = list(net.frames(seconds=0.4))
-            net.stop()  # reads statuses while the stop syncs still go out: the basestation holds them
+            stats = net.stop()  # reads statuses while the stop syncs still go out: the basestation holds them
             assert frames[0].number == 0 and frames[0].devices == tuple(ids)
             assert all(f.present.all() for f in frames[2:])
+            # a loaded host reads the capture's last frames after the window: they wait in the queue, and only them
+            frames += net.frames(seconds=0)
+            assert [f.number for f in frames] == list(range(stats.frames_expected))
+            assert {f.devices for f in frames} == {tuple(ids)}
+
+
+def test_start_discards_the_unread_frames_of_the_capture_before(station):
+    with Network.open(station.path) as net:
+        six_frames = threading.Event()
+        net.add_callback(lambda f: f.number >= 5 and six_frames.set())
+        net.start([1, 2], 64.0)
+        assert six_frames.wait(timeout=30)
+        net.stop(read_status=False)
+        assert net.queue.qsize() >= 6  # nobody read them
+        net.start([4], 64.0)
+        first = next(net.frames())
+        net.stop(read_status=False)
+    assert first.number == 0 and first.devices == (4,)
 
 
 def test_calibration_upload_reaches_a_firmware_device(tmp_path: Path):
@@ -233,38 +268,39 @@ def test_commands_from_several_threads_each_get_their_own_answer(station):
     assert results == {d: [d] * 15 for d in (1, 2, 3)}
 
 
+def stream_cli(path: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "orient2_core.cli", "stream", "--port", path, "--seconds", "60",
+                             "--json", "--quiet"], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            stdin=subprocess.DEVNULL)
+
+
 def test_stream_cli_ctrl_c_stops_the_capture_and_still_reports():
-    proc, path = start_cli("--simulate", "2")
-    try:
-        stream = subprocess.Popen([sys.executable, "-m", "orient2_core.cli", "stream", "--port", path, "--seconds",
-                                   "60", "--json", "--quiet"], cwd=REPO, stdout=subprocess.PIPE,
-                                  stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL)
-        time.sleep(3.0)
-        stream.send_signal(signal.SIGINT)
-        out, err = stream.communicate(timeout=30)
+    with Basestation(simulated_network(2)) as station:
+        stream = stream_cli(station.path)
+        try:  # however long the interpreter takes to start: interrupted once its capture is under way
+            assert wait_until(lambda: station.stats["frames_sent"] > 64, timeout_s=60.0), "no capture"
+            stream.send_signal(signal.SIGINT)
+            out, err = stream.communicate(timeout=30)
+        finally:
+            if stream.poll() is None:
+                stream.kill()
         assert stream.returncode == 130, err
         report = json.loads(out)
         assert report["frames_received"] == report["frames_expected"] > 20
-        with Network.open(path) as net:  # the capture was stopped: the network answers discovery again
+        with Network.open(station.path) as net:  # the capture was stopped: the network answers discovery again
             assert [d.address for d in net.discover()] == [1, 2]
-    finally:
-        proc.terminate()
-        proc.wait(timeout=10)
 
 
 def test_stream_cli_reports_what_arrived_when_the_basestation_vanishes():
-    proc, path = start_cli("--simulate", "2")
-    stream = subprocess.Popen([sys.executable, "-m", "orient2_core.cli", "stream", "--port", path, "--seconds", "60",
-                               "--json", "--quiet"], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                              text=True, stdin=subprocess.DEVNULL)
-    try:
-        time.sleep(3.0)
-        proc.terminate()  # the emulator goes away under the host
-        out, err = stream.communicate(timeout=30)
-    finally:
-        proc.wait(timeout=10)
-        if stream.poll() is None:
-            stream.kill()
+    with Basestation(simulated_network(2)) as station:
+        stream = stream_cli(station.path)
+        try:
+            assert wait_until(lambda: station.stats["frames_sent"] > 64, timeout_s=60.0), "no capture"
+            station.close()  # the emulator goes away under the host
+            out, err = stream.communicate(timeout=30)
+        finally:
+            if stream.poll() is None:
+                stream.kill()
     assert stream.returncode == 1
     assert err.strip().splitlines()[-1].startswith("orient2: error: serial link to")
     assert json.loads(out)["frames_received"] > 20  # the frames that did arrive are reported
