@@ -118,3 +118,20 @@ def test_the_recorder_names_the_devices_filter_over_the_link() -> None:
         assert device_filter(net, [2]) == "paper"
     with Basestation(simulated_network(2, seed=3)) as bs, Network.open(bs.path) as net:
         assert device_filter(net, [1, 2]) is None
+
+
+def test_a_take_started_mid_walk_starts_from_the_walk_not_from_rest() -> None:
+    """Record pressed while the subject walks (no stance just before): the filters had settled on the walk, so a
+    steady walk with its stride's speed ripple leans nothing; the rest assumption would invent a start transient."""
+    rate = 60.0
+    t = np.arange(600) / rate
+    stride_hz = 1.8  # a 1.4 m/s walk's forward speed swings ±0.15 m/s at the step rate
+    north = 1.4 * t + 0.15 / (2 * np.pi * stride_hz) * (1 - np.cos(2 * np.pi * stride_hz * t))
+    walk = np.stack([np.full_like(t, 0.5), np.ones_like(t), north + 12.0], axis=1)
+    steady = _deg(acceleration_tilt(walk, rate, at_rest=False))
+    from_rest = _deg(acceleration_tilt(walk, rate))
+    assert steady.max() < 0.1 and from_rest.max() > 1.5, (steady.max(), from_rest.max())  # 0.03° vs 1.8°
+    # a take that does start from standing is unchanged by the steady start (its first second's mean velocity ≈ 0)
+    run = np.stack([np.zeros_like(t), np.ones_like(t), _run_path(t, start_s=1.5)], axis=1)
+    np.testing.assert_allclose(_deg(acceleration_tilt(run, rate, at_rest=False)), _deg(acceleration_tilt(run, rate)),
+                               atol=0.05)

@@ -25,7 +25,9 @@ Acceleration tilt (``tilt``, with root motion): the lean a change of the body's 
 estimate (its filter low-passes the accelerometer) is predicted from the root's path and taken off the body
 (:mod:`orient2_core.body.tilt`), and root motion runs again. By default only for takes whose ``meta`` says the devices
 ran the default on-board filter (``"device_filter": "ours"``, which ``host.capture.record`` journals from the
-devices' configuration): on other orientations it would add the lean it removes.
+devices' configuration): on other orientations it would add the lean it removes. The filters start settled at rest
+when the take's stance or heading-pose window ends just before its capture (:data:`STILL_BEFORE_S`), else on the
+motion the take starts in.
 
 Stay aligned (``align``, off by default): the body-model heading correction of
 :class:`orient2_core.body.align.StayAligned` (the knees' hinge constraint) is run over the resampled device
@@ -67,6 +69,9 @@ __all__ = ["MAX_HEADING_RESIDUAL_DEG", "Bake", "bake", "bake_file", "heading_cal
 
 #: Output frames posed at a time: bounds the working arrays (≈ 40 MB for 21 joints) whatever the take's length.
 _CHUNK_FRAMES = 1 << 15
+#: a take whose stance (or heading pose) window ends at most this long before its first output frame starts at rest
+#: for the acceleration-tilt model (the subject then stood still); otherwise it starts in steady motion
+STILL_BEFORE_S = 1.0
 
 
 @dataclass(eq=False)
@@ -332,8 +337,10 @@ def bake(take: Take, *, fps: float | None = None, times_s: ArrayLike | None = No
         tilt = take.meta.get("device_filter") == TILT_FILTER
     if tilt and contacts is not None:  # the path's accelerations lean every estimate: take that off, pin again
         params = root_motion if isinstance(root_motion, RootMotionParams) else RootMotionParams()
+        still = [take.marks[m] for m in ("stance_end", "heading_end") if m in take.marks]
+        at_rest = bool(still) and t_out[0] - max(still) <= STILL_BEFORE_S  # else Record was pressed mid-motion
         remove_acceleration_tilt(rotations, translations, rate, params.unit_m(skeleton),
-                                 gravity_m_s2=params.gravity_m_s2)
+                                 gravity_m_s2=params.gravity_m_s2, at_rest=at_rest)
         contacts = _root_motion(skeleton, calibrations[0], rotations, translations, rate, root_motion)
     fit = None
     if reference and take.positions and contacts is not None:

@@ -12,7 +12,10 @@ accelerometers; through the same low-pass its second derivative gives that lean 
 :func:`remove_acceleration_tilt` takes it off the whole body (the root's rotation), then root motion runs again on
 the straightened legs. No threshold: the filter's own time constant and gravity.
 
-Assumptions: the path starts at rest (a take begins after its stance), and the devices ran the default filter
+The filter's state at the take's first frame: settled at rest when the take holds its stance window (the subject
+stood still just before), else settled on the motion the take starts in (Record pressed mid-walk), taken as steady
+at the path's mean velocity over its first second — a constant velocity leans nothing. Assumptions: the devices ran
+the default filter
 (a take's ``meta["device_filter"] == "ours"``, which ``bake`` checks by default) — not for the paper's preset
 (``filter_preset="paper"``), other hardware, or orientations that are not low-passed accelerometer inclinations
 (exact ones, the benches' gyro-only / accel-mag-only baselines). Measured in
@@ -40,9 +43,10 @@ _UP = np.array([0.0, 1.0, 0.0])
 
 
 def acceleration_tilt(root_m: ArrayLike, rate_hz: float, *, gravity_m_s2: float = 9.81,
-                      tau_s: float = FILTER_ACC_TAU_S) -> Array:
+                      tau_s: float = FILTER_ACC_TAU_S, at_rest: bool = True) -> Array:
     """(F, 4) the rotation (Y-up world frame) that takes the true orientations onto the devices' leaning estimates,
-    for a root path ``root_m`` (F, 3) in metres (Y up) sampled at ``rate_hz``, at rest before its first frame."""
+    for a root path ``root_m`` (F, 3) in metres (Y up) sampled at ``rate_hz``: at rest before its first frame, or
+    (``at_rest=False``) moving steadily at its first second's mean velocity."""
     p = np.asarray(root_m, dtype=np.float64)
     n = p.shape[0]
     if p.ndim != 2 or p.shape[1] != 3:
@@ -50,8 +54,16 @@ def acceleration_tilt(root_m: ArrayLike, rate_hz: float, *, gravity_m_s2: float 
     cutoff_hz = math.sqrt(2.0) / (2.0 * math.pi * tau_s)
     if n < 3 or not rate_hz > 2.0 * cutoff_hz:
         return np.tile(quat.identity(), (n, 1))
-    # LP(a) = d²/dt² LP(p) (linear filters commute with differentiation); LP from rest at the first position
-    lp = sosfilt_from_rest(butter_lowpass_sos(2, cutoff_hz, rate_hz), p)
+    # LP(a) = d²/dt² LP(p) (linear filters commute with differentiation); LP from rest at the first position, or
+    # from rest 6 τ before it on a straight line at the starting velocity (the transient then under 0.3 %)
+    lead = 0
+    if not at_rest:
+        k = min(n, max(2, round(rate_hz)))
+        t = np.arange(k) / rate_hz
+        v0 = np.polyfit(t, p[:k], 1)[0]  # (3,) least-squares slope: a stride's swing averages out over a second
+        lead = math.ceil(6.0 * tau_s * rate_hz)
+        p = np.concatenate([p[0] + np.arange(-lead, 0)[:, None] / rate_hz * v0, p])
+    lp = sosfilt_from_rest(butter_lowpass_sos(2, cutoff_hz, rate_hz), p)[lead:]
     acc = np.empty_like(lp)
     acc[1:-1] = (lp[2:] - 2.0 * lp[1:-1] + lp[:-2]) * rate_hz**2  # central second differences
     acc[0], acc[-1] = acc[1], acc[-2]
@@ -65,9 +77,10 @@ def acceleration_tilt(root_m: ArrayLike, rate_hz: float, *, gravity_m_s2: float 
 
 
 def remove_acceleration_tilt(rotations: Array, translations: Array, rate_hz: float, metres_per_unit: float, *,
-                             gravity_m_s2: float = 9.81) -> None:
+                             gravity_m_s2: float = 9.81, at_rest: bool = True) -> None:
     """Take the predicted lean (:func:`acceleration_tilt` of the root's path ``translations[:, 0]``) off the whole
     body: the root's rotation ``rotations[:, 0]`` (F, J, 4 local rotations, the root's being its world one), in
     place."""
-    tilt = acceleration_tilt(translations[:, 0] * metres_per_unit, rate_hz, gravity_m_s2=gravity_m_s2)
+    tilt = acceleration_tilt(translations[:, 0] * metres_per_unit, rate_hz, gravity_m_s2=gravity_m_s2,
+                             at_rest=at_rest)
     rotations[:, 0] = quat.multiply(quat.conjugate(tilt), rotations[:, 0])
