@@ -336,6 +336,11 @@ class _Window:
     first_s: float | None = None
     last_s: float | None = None
 
+    @property
+    def pose(self) -> str:
+        """What the subject holds, for the prompts."""
+        return "stance pose" if self.kind == "stance" else "heading pose (both arms lowered 60 deg)"
+
 
 @dataclass
 class _Take:
@@ -621,12 +626,11 @@ class Capture:
 
     def _window_frame(self, frame: Frame, t: float) -> None:
         s = self._window
-        pose = "stance pose" if s.kind == "stance" else "heading pose (both arms lowered 60 deg)"
         if s.start_s is None:
             s.start_s = t + s.countdown_s
             s.end_s = s.start_s + s.window_s if s.end_by_s is None else min(s.start_s + s.window_s, s.end_by_s)
             if s.countdown_s == 0:
-                self._emit(f"{s.kind}_started", f"stand still in the {pose} for {s.end_s - s.start_s:g} s")
+                self._emit(f"{s.kind}_started", f"stand still in the {s.pose} for {s.end_s - s.start_s:g} s")
         if t > s.end_s:
             self._window = None
             (self._end_stance if s.kind == "stance" else self._end_heading)(s, t)
@@ -636,7 +640,7 @@ class Capture:
         if s.first_s is None:
             s.first_s = t
             if s.countdown_s > 0:
-                self._emit(f"{s.kind}_started", f"stand still in the {pose} for {s.end_s - t:.1f} s")
+                self._emit(f"{s.kind}_started", f"stand still in the {s.pose} for {s.end_s - t:.1f} s")
         s.last_s = t
         q = frame.quat[self._columns]
         s.q.append(q)
@@ -655,15 +659,20 @@ class Capture:
         except Orient2Error as exc:
             self._emit("heading_failed", f"heading pose not usable: {exc}")
             return
-        self._set_calibration(result)
-        take = self._take
-        if take is not None:
-            take.journal.mark("heading_start", s.first_s)
-            take.journal.mark("heading_end", s.last_s)
-            take.journal.add_calibration(result)
-            take.calibration = result
+        self._adopt(result, s)
         self._emit("heading", f"heading {np.degrees(result.heading_rad):.1f} deg from {len(s.q)} frames (fit residual "
                    f"{result.extra['heading_residual_deg']:.2f} deg)", calibration=result)
+
+    def _adopt(self, calibration: Calibration, s: _Window) -> None:
+        """Pose with ``calibration`` from now on; a take recording gets the window's marks (``{kind}_start``,
+        ``{kind}_end``) and the calibration."""
+        self._set_calibration(calibration)
+        take = self._take
+        if take is not None:
+            take.journal.mark(f"{s.kind}_start", s.first_s)
+            take.journal.mark(f"{s.kind}_end", s.last_s)
+            take.journal.add_calibration(calibration)
+            take.calibration = calibration
 
     def _end_stance(self, s: _Window, t: float) -> None:
         take = self._take
@@ -675,12 +684,7 @@ class Capture:
         except Orient2Error as exc:
             self._emit("calibration_failed", f"calibration failed: {exc}")
         else:
-            self._set_calibration(result)
-            if take is not None:
-                take.journal.mark("stance_start", s.first_s)
-                take.journal.mark("stance_end", s.last_s)
-                take.journal.add_calibration(result)
-                take.calibration = result
+            self._adopt(result, s)
             spread = result.spread_deg
             worst = int(np.argmax(spread))
             self._emit("calibrated", f"calibrated {len(result.device_ids)} devices from {len(s.q)} frames: "
