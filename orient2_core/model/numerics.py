@@ -434,10 +434,7 @@ def sosfiltfilt(sos: Array, x: ArrayLike, padlen: int) -> Array:
         left = 2.0 * flat[0] - flat[padlen:0:-1]
         right = 2.0 * flat[-1] - flat[-2:-(padlen + 2):-1]
         flat = np.concatenate([left, flat, right])
-    zi = _sos_step_state(sos)[:, :, None]
-    run = _sosfilt()
-    y = run(sos, np.ascontiguousarray(flat), zi * flat[0])
-    y = run(sos, np.ascontiguousarray(y[::-1]), zi * y[-1])[::-1]
+    y = sosfilt_from_rest(sos, sosfilt_from_rest(sos, flat)[::-1])[::-1]
     if padlen:
         y = y[padlen:-padlen]
     return np.ascontiguousarray(y).reshape(shape)
