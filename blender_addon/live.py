@@ -491,13 +491,13 @@ class LiveSession:
         return True
 
     def _on_event(self, event) -> None:
+        if event.kind in ("heading", "heading_failed"):
+            self.heading_result = event.text
         if event.kind in ("calibrated", "heading"):
             _store_calibration(self.rig, event.calibration)
             self.error = None
         elif event.kind in ("calibration_failed", "heading_failed"):
             self.error = event.text
-        if event.kind in ("heading", "heading_failed"):
-            self.heading_result = event.text
         elif event.kind == "take_ended":
             self.last_take = event.summary
             if event.summary.reason is EndReason.ERROR:
