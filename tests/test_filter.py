@@ -278,6 +278,46 @@ def test_recovers_quickly_from_a_saturating_flip(after_dps: float) -> None:
         assert late[k + int(2 * rate)] > 20.0
 
 
+def railed_spin_then_swing(rate_hz: float) -> tuple[np.ndarray, ...]:
+    """8 s at rest, 0.1 s spinning at 1500 °/s about the sensor's x axis (the gyro rails at 1200 °/s and misses
+    ~29°), then 4 s of a limb swinging at up to 200 °/s about y with ±2 g along north: never quasi-static, and the
+    accelerometer far from gravity. Returns truth, gyro, accel, field and the first sample after the spin."""
+    n_rest, n_spin, n_after = int(8 * rate_hz), round(0.1 * rate_hz), int(4 * rate_hz)
+    t_after = np.arange(n_after) / rate_hz
+    swing = np.zeros((n_after, 3))
+    swing[:, 1] = np.radians(200.0) * np.sin(2 * np.pi * 1.5 * t_after)
+    omega = np.concatenate([np.zeros((n_rest, 3)), np.tile(np.radians([1500.0, 0.0, 0.0]), (n_spin, 1)), swing])
+    steps = quat.from_rotvec(omega / rate_hz)
+    q_true = np.empty((omega.shape[0], 4))
+    q = Q_TILTED
+    for i in range(omega.shape[0]):
+        q = quat.multiply(q, steps[i]) if i else q
+        q_true[i] = q
+    k = n_rest + n_spin
+    lin = np.zeros((omega.shape[0], 3))
+    lin[k:, 0] = 2.0 * G * np.sin(2 * np.pi * 3.0 * t_after)
+    q_inv = quat.conjugate(q_true)
+    gyr = np.clip(omega, -GYRO_RANGE * 1.01, GYRO_RANGE * 1.01)
+    return q_true, gyr, quat.rotate(q_inv, UP_NED + lin), quat.rotate(q_inv, FIELD_NED), k
+
+
+def test_the_railed_axis_fix_takes_the_missed_turn_from_the_field() -> None:
+    rate = 256.0
+    q_true, gyr, acc, mag, k = railed_spin_then_swing(rate)
+    fixed = angle_deg(estimate_orientation(gyr, acc, mag, rate, gyro_range_rad_s=GYRO_RANGE), q_true)
+    old = angle_deg(estimate_orientation(gyr, acc, mag, rate, gyro_range_rad_s=GYRO_RANGE, recover_axis=False),
+                    q_true)
+    assert 25.0 < fixed[k - 1] == old[k - 1] < 35.0  # what the railed gyro missed (measured 29.2°)
+    assert fixed[k + round(0.1 * rate)] < 6.0 and np.max(fixed[k + round(0.3 * rate):]) < 3.0  # 4.0°, then < 1.6°
+    assert old[k + round(1.0 * rate)] > 20.0  # the accelerometer alone, swinging: still ~30° off after 1 s
+    # a field whose norm is off (a disturbance) is not used: the recovery is exactly the one without the fix
+    bad = mag.copy()
+    bad[k:] *= 1.2
+    np.testing.assert_array_equal(
+        estimate_orientation(gyr, acc, bad, rate, gyro_range_rad_s=GYRO_RANGE),
+        estimate_orientation(gyr, acc, bad, rate, gyro_range_rad_s=GYRO_RANGE, recover_axis=False))
+
+
 def test_recovery_averages_linear_acceleration_when_never_quasi_static() -> None:
     rate = 256.0
     q_true, gyr, acc, mag, k = spike_then_turn(rate, after_dps=150.0)  # too fast to count as quasi-static
@@ -338,8 +378,13 @@ def test_a_brief_mild_saturation_does_not_unsettle_a_good_estimate() -> None:
     lin = np.zeros_like(acc)
     lin[k:, 0] = 1.0 * G * np.sin(2 * np.pi * 1.5 * t[k:])  # ±1 g along north at 1.5 Hz
     acc = acc + quat.rotate(quat.conjugate(q_true), lin)
-    err = {conf: angle_deg(estimate_orientation(gyr, acc, mag, rate, gyro_range_rad_s=GYRO_RANGE,
+    err = {conf: angle_deg(estimate_orientation(gyr, acc, mag, rate, gyro_range_rad_s=GYRO_RANGE, recover_axis=False,
                                                 recover_confirm_rad=conf), q_true)[k:] for conf in (0.0, 0.35)}
     assert 1.0 < err[0.35][0] < 3.0
     assert np.max(err[0.35]) < 3.0  # measured 2.2°
     assert np.max(err[0.0]) > 2.5 * np.max(err[0.35])  # fast gains on every saturation: 8.0°
+    # the railed-axis fix (default) takes the missed turn from the field, which then agrees: no fast gains either way
+    for conf in (0.0, 0.35):
+        fixed = angle_deg(estimate_orientation(gyr, acc, mag, rate, gyro_range_rad_s=GYRO_RANGE,
+                                               recover_confirm_rad=conf), q_true)[k:]
+        assert np.max(fixed) < 2.5 and fixed[round(0.3 * rate)] < 0.8 * err[0.35][round(0.3 * rate)]  # 1.4 vs 2.0°

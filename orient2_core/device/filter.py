@@ -50,7 +50,12 @@ class FilterParams:
     - ``adaptive``: the heading gain starts as a running mean and decays to its steady value.
     - ``recover`` (needs ``decouple`` and ``gyro_range_rad_s``): after a saturated gyro, the field is judged by its
       norm only for ``recover_s``; once a detector low-pass shows the inclination ``recover_confirm_rad`` off,
-      inclination and heading follow with ``recover_tau_s``; a quasi-static spell re-initialises from TRIAD.
+      inclination and heading follow with ``recover_tau_s``; a quasi-static spell re-initialises from TRIAD (over
+      the whole spell, up to ``recover_static_max_s``).
+    - ``recover_axis``: first, for ``recover_axis_s`` after the gyro is back in range, the rotation it missed is
+      measured by the magnetometer (which, unlike the accelerometer, the swing does not disturb): a railed gyro
+      loses rotation about its railed axes only, so one angle about them is what turns the reference field, seen
+      through the estimate, onto the measured one.
     """
 
     #: Bachmann gain k (1/s) of the paper's quaternion-error correction (used when ``decouple`` is off).
@@ -98,6 +103,8 @@ class FilterParams:
     #: quasi-static (|a| within ``recover_static_tol_g`` of 1 g, turning slower than ``recover_static_rad_s``) for
     #: ``recover_static_s``.
     recover_static_s: float = 0.1
+    #: ... and again on every quiet sample after it, over the spell so far, until the spell ends or lasts this long.
+    recover_static_max_s: float = 1.0
     recover_static_tol_g: float = 0.1
     recover_static_rad_s: float = math.radians(30.0)
     #: the short time constants act only once a low-pass of ``recover_tau_s`` shows the inclination off by more
@@ -107,6 +114,18 @@ class FilterParams:
     #: (|a| within ``mag_dip_acc_tol_g`` of 1 g), matches the reference, so a wrong estimate cannot lock it out.
     mag_dip_acc: bool = True
     mag_dip_acc_tol_g: float = 0.05
+    recover_axis: bool = True
+    recover_axis_s: float = 0.25
+    #: the missed angle is taken up with this time constant (s): the magnetometer's noise averaged over a few
+    #: samples.
+    recover_axis_tau_s: float = 0.05
+    #: ... and when, at the end of ``recover_axis_s``, the field seen through the estimate is within this angle of
+    #: the reference, the rest of the recovery goes without the short time constants (they are for a lost estimate,
+    #: and a swinging limb's accelerations would only mislead them); the quasi-static re-initialisation stays.
+    recover_axis_done_rad: float = math.radians(5.0)
+    #: a rotation about the axis keeps the angle between it and the field: the fix acts only while the measured
+    #: field makes the reference's angle with the axis within this (else the error is not about that axis alone).
+    recover_axis_cone_rad: float = math.radians(5.0)
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -124,7 +143,7 @@ class FilterParams:
     def paper(cls, gain_k: float = 0.5, acc_tol_g: float = 0.1) -> FilterParams:
         """The plain Orient-2 / Bachmann filter: quaternion-error correction with gain k, |a| ≈ 1 g gate only."""
         return cls(gain_k=gain_k, acc_tol_g=acc_tol_g, decouple=False, acc_lpf=False, bias_est=False, rest=False,
-                   mag_gate=False, adaptive=False, recover=False, mag_dip_acc=False)
+                   mag_gate=False, adaptive=False, recover=False, mag_dip_acc=False, recover_axis=False)
 
     def replace(self, **changes: float | bool) -> FilterParams:
         """A copy with some fields changed (unknown names raise :class:`FilterError`)."""
@@ -139,11 +158,13 @@ class FilterParams:
  C_K_BIAS, C_BIAS_MAX, C_REST, C_REST_N, C_K_REST, C_REST_GYR, C_REST_ACC, C_K_REST_BIAS, C_MAG_GATE, C_MAG_NORM,
  C_MAG_DIP, C_K_MAG_REF, C_MAG_NEW_N, C_ADAPTIVE, C_MAG_FIRST_N, C_BIAS_MOTION, C_SAT, C_REC_N,
  C_DIP_ACC, C_DIP_ACC_TOL, C_K_REC, C_RB0, C_RB1, C_RB2, C_RA1, C_RA2, C_QS_N, C_QS_ACC, C_QS_GYR,
- C_REC_CONF) = range(44)
-N_COEF = 44
+ C_REC_CONF, C_AXIS, C_AXIS_N, C_K_AXIS, C_AXIS_DONE, C_AXIS_CONE, C_QS_MAX_N) = range(50)
+N_COEF = 50
 #: a gyro axis reading beyond this fraction of the full scale counts as saturated (the ADC rails at the full scale
 #: give the calibrated range within the per-axis scale errors, a few per cent).
 SATURATION_FRACTION = 0.97
+#: the railed-axis fix needs both fields at least this far (share of the norm) from the axis, about 17°
+AXIS_MIN_PERP = 0.3
 
 # --- state vector -------------------------------------------------------------------------------------------------
 S_Q = 0  # 4: the estimate
@@ -171,7 +192,9 @@ S_QS_MAG = 36
 S_QS_MAG_N = 39
 S_LPR = 40  # 3 + 3: the fast (recover_tau_s) quasi-inertial accel low-pass of a recovery
 S_REC_CONF = 46  # 1 once the fast low-pass has confirmed a gross inclination error (> recover_confirm_rad)
-N_STATE = 47
+S_RAIL = 47  # 3: the last saturation's railed axes (signed, global frame, summed): the missed rotation's axis
+S_AXIS_OK = 50  # 1 once the railed-axis fix has brought the field into agreement (no fast gains this recovery)
+N_STATE = 51
 
 
 def _gain(dt: float, tau: float) -> float:
@@ -225,11 +248,17 @@ def _coefficients(params: FilterParams, rate_hz: float) -> Array:
     c[C_REC_N] = max(params.recover_s / dt, 1.0)
     c[C_K_REC] = _gain(dt, params.recover_tau_s)
     c[C_QS_N] = max(params.recover_static_s / dt, 1.0)
+    c[C_QS_MAX_N] = max(params.recover_static_max_s / dt, c[C_QS_N])
     c[C_QS_ACC] = params.recover_static_tol_g
     c[C_QS_GYR] = params.recover_static_rad_s
     c[C_REC_CONF] = params.recover_confirm_rad
     c[C_DIP_ACC] = params.mag_dip_acc
     c[C_DIP_ACC_TOL] = params.mag_dip_acc_tol_g
+    c[C_AXIS] = params.recover_axis
+    c[C_AXIS_N] = params.recover_axis_s / dt
+    c[C_K_AXIS] = _gain(dt, params.recover_axis_tau_s)
+    c[C_AXIS_DONE] = params.recover_axis_done_rad
+    c[C_AXIS_CONE] = params.recover_axis_cone_rad
     return c
 
 
@@ -455,13 +484,57 @@ def _mag_usable(c: Array, s: Array, q: Quat, mag: Vec3, acc: Vec3, recovering: b
     return False
 
 
+@njit(cache=True, inline="always")
+def _railed(rate: float, limit: float) -> float:
+    """+1 / -1 for a gyro axis railed positive / negative, 0 in range."""
+    return 0.0 if abs(rate) < limit else (1.0 if rate > 0.0 else -1.0)
+
+
+@njit(cache=True)
+def _field_angle(s: Array, q: Quat, mag: Vec3) -> float:
+    """Angle (rad) between the reference field and the measured one seen through the estimate q."""
+    seen = _rot(q, mag)
+    ref = (math.cos(s[S_MAG_DIP]), 0.0, math.sin(s[S_MAG_DIP]))
+    return math.acos(max(-1.0, min(1.0, _dot(seen, ref) / _norm3(seen))))
+
+
+@njit(cache=True)
+def _railed_axis_fix(c: Array, s: Array, q: Quat, mag: Vec3) -> tuple[Quat, bool]:
+    """Recovery's first step: turn the estimate about the last saturation's railed axis by part of the angle that
+    maps the reference field onto the measured field seen through the estimate. The axis is held in the global
+    frame, where an error the gyro left stays put while the device goes on turning. Nothing when the field's norm
+    is off, when either field is too close to the axis to show an angle about it, or when they differ along it
+    (the error is not about that axis alone). Returns the estimate and whether it was turned."""
+    u = _get3(s, S_RAIL)
+    un = _norm3(u)
+    ref = s[S_MAG_NORM]
+    if un == 0.0 or ref <= 0.0 or abs(_norm3(mag) - ref) > c[C_MAG_NORM] * ref:
+        return q, False
+    u = (u[0] / un, u[1] / un, u[2] / un)
+    seen = _rot(q, mag)
+    ref_g = (ref * math.cos(s[S_MAG_DIP]), 0.0, ref * math.sin(s[S_MAG_DIP]))
+    pu, mu = _dot(ref_g, u), _dot(seen, u)
+    p = _axpy(-pu, u, ref_g)
+    m = _axpy(-mu, u, seen)
+    pn, mn = _norm3(p), _norm3(m)
+    if min(pn, mn) < AXIS_MIN_PERP * ref or abs(math.atan2(pn, pu) - math.atan2(mn, mu)) > c[C_AXIS_CONE]:
+        return q, False
+    cross = (p[1] * m[2] - p[2] * m[1], p[2] * m[0] - p[0] * m[2], p[0] * m[1] - p[1] * m[0])
+    angle = -math.atan2(_dot(u, cross), _dot(p, m)) * c[C_K_AXIS]
+    r = _from_rotvec((u[0] * angle, u[1] * angle, u[2] * angle))
+    return _normalized(_qmul(r, q)), True
+
+
 @njit(cache=True)
 def _quiet_update(c: Array, s: Array, q_gyro: Quat, q: Quat, acc: Vec3, mag: Vec3, quiet: bool,
                   field_ok: bool) -> tuple[Quat, bool]:
     """Recovery: average the specific force and field in the estimate's frame over a quasi-static spell; once it
-    has lasted ``recover_static_s``, re-initialise the estimate from their TRIAD and end the recovery. Returns the
-    estimate and whether it was re-initialised."""
+    has lasted ``recover_static_s``, re-initialise the estimate from their TRIAD, and again on every further quiet
+    sample (a longer average, a better estimate) until the spell ends or lasts ``recover_static_max_s``: then the
+    recovery is over. Returns the estimate and whether it was re-initialised."""
     if not quiet:
+        if s[S_QS_N] >= c[C_QS_N]:  # the spell that re-initialised the estimate is over
+            s[S_REC_N] = c[C_REC_N]
         s[S_QS_N], s[S_QS_MAG_N] = 0.0, 0.0
         return q, False
     r = _qmul(q, _conj(q_gyro))  # this sample's correction of the estimate's frame
@@ -478,13 +551,15 @@ def _quiet_update(c: Array, s: Array, q_gyro: Quat, q: Quat, acc: Vec3, mag: Vec
     if n < c[C_QS_N]:
         return q, False
     # TRIAD in the estimate's frame (heading kept when too few fields were clean) rotates it onto NED
-    if s[S_QS_MAG_N] < 0.5 * n:
-        field = (0.0, 0.0, 0.0)
-    q = _normalized(_qmul(_triad((-up[0], -up[1], -up[2]), field, (1.0, 0.0, 0.0)), q))
+    t = _triad((-up[0], -up[1], -up[2]), field if s[S_QS_MAG_N] >= 0.5 * n else (0.0, 0.0, 0.0), (1.0, 0.0, 0.0))
+    q = _normalized(_qmul(t, q))
+    _set3(s, S_QS_UP, _rot(t, up))  # the averages follow the estimate's frame
+    _set3(s, S_QS_MAG, _rot(t, field))
     _lpf_steady(c, s, (0.0, 0.0, -c[C_G]), C_B0, S_LP1)
     s[S_REC_CONF] = 0.0
-    s[S_REC_N] = c[C_REC_N]
-    s[S_QS_N], s[S_QS_MAG_N] = 0.0, 0.0
+    if n >= c[C_QS_MAX_N]:
+        s[S_REC_N] = c[C_REC_N]
+        s[S_QS_N], s[S_QS_MAG_N] = 0.0, 0.0
     return q, True
 
 
@@ -524,6 +599,11 @@ def _run(gyr: Array, acc: Array, mag: Array, c: Array, s: Array, out: Array) -> 
         gi = (gyr[i, 0], gyr[i, 1], gyr[i, 2])
         sat = abs(gi[0]) >= c[C_SAT] or abs(gi[1]) >= c[C_SAT] or abs(gi[2]) >= c[C_SAT]
         if sat:  # the integrated rotation is wrong by an unknown amount: recover once the gyro is back in range
+            if s[S_REC_N] >= c[C_AXIS_N]:  # a new saturation, not the same one resumed
+                _set3(s, S_RAIL, (0.0, 0.0, 0.0))
+            s[S_AXIS_OK] = 0.0
+            _set3(s, S_RAIL, _axpy(1.0, _rot(_get_q(s), (_railed(gi[0], c[C_SAT]), _railed(gi[1], c[C_SAT]),
+                                                     _railed(gi[2], c[C_SAT]))), _get3(s, S_RAIL)))
             s[S_REC_N] = 0.0
             if s[S_REC_CONF] == 0.0:  # the detector starts from "the estimate is right"
                 _lpf_steady(c, s, (0.0, 0.0, -g), C_RB0, S_LPR)
@@ -540,9 +620,15 @@ def _run(gyr: Array, acc: Array, mag: Array, c: Array, s: Array, out: Array) -> 
         if recovering:  # every sample with the gyro in range (the low-pass averages linear accelerations out)
             acc_ok = not sat and an > 0.0
             s[S_REC_N] += 0.0 if sat else 1.0
+        axis_fixed = False
+        axis_window = recovering and not sat and has_mag and c[C_AXIS] != 0.0 and s[S_REC_N] <= c[C_AXIS_N]
+        if axis_window:
+            q, axis_fixed = _railed_axis_fix(c, s, q, m)
+            if axis_fixed and s[S_REC_N] >= c[C_AXIS_N] and _field_angle(s, q, m) <= c[C_AXIS_DONE]:
+                s[S_AXIS_OK] = 1.0
         mag_ok = has_mag and not sat and _mag_usable(c, s, q, m, a, recovering)
         s[S_MAG_DIST] = 0.0 if mag_ok or not has_mag else 1.0
-        gross = False  # this sample's correction fixes a confirmed gross error: not evidence of gyro bias
+        gross = axis_fixed  # this sample's correction fixes a (confirmed) gross error: not evidence of gyro bias
         if c[C_DECOUPLE] == 0.0:
             # the paper: q̇ += k (q_abs - q), with q_abs from TRIAD (current north when the field is unusable)
             down_s = (-a[0], -a[1], -a[2])
@@ -560,7 +646,8 @@ def _run(gyr: Array, acc: Array, mag: Array, c: Array, s: Array, out: Array) -> 
             if acc_ok:
                 if recovering:  # the fast low-pass: a detector until it confirms a gross error, then the correction
                     up_g = _lowpass(c, s, _rot(q, a), C_RB0, S_LPR)
-                    if s[S_REC_CONF] == 0.0 and math.atan2(math.hypot(up_g[0], up_g[1]), -up_g[2]) > c[C_REC_CONF]:
+                    if (s[S_REC_CONF] == 0.0 and not axis_fixed and s[S_AXIS_OK] == 0.0
+                            and math.atan2(math.hypot(up_g[0], up_g[1]), -up_g[2]) > c[C_REC_CONF]):
                         s[S_REC_CONF] = 1.0
                 confirmed = recovering and s[S_REC_CONF] != 0.0
                 gross = confirmed
