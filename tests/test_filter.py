@@ -310,6 +310,15 @@ def test_the_railed_axis_fix_takes_the_missed_turn_from_the_field() -> None:
     assert 25.0 < fixed[k - 1] == old[k - 1] < 35.0  # what the railed gyro missed (measured 29.2°)
     assert fixed[k + round(0.1 * rate)] < 6.0 and np.max(fixed[k + round(0.3 * rate):]) < 3.0  # 4.0°, then < 1.6°
     assert old[k + round(1.0 * rate)] > 20.0  # the accelerometer alone, swinging: still ~30° off after 1 s
+    # the fix is kept only if the field agrees at the window's end (0.25 s): disturbed from 0.15 s on, it cannot
+    # confirm, so the turn is taken back and the estimate is where the recovery without the fix had it
+    late = mag.copy()
+    late[k + round(0.15 * rate):k + int(2 * rate)] *= 1.2
+    with_fix, without = (angle_deg(estimate_orientation(gyr, acc, late, rate, gyro_range_rad_s=GYRO_RANGE,
+                                                        recover_axis=on), q_true) for on in (True, False))
+    end = k + round(0.25 * rate)
+    assert with_fix[end - 30] < 5.0 < 25.0 < without[end - 30]  # measured 1.7° against 29.6°
+    assert np.max(np.abs(with_fix[end:end + 25] - without[end:end + 25])) < 0.5  # measured 0.33°
     # a field whose norm is off (a disturbance) is not used: the recovery is exactly the one without the fix
     bad = mag.copy()
     bad[k:] *= 1.2

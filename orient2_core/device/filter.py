@@ -194,7 +194,8 @@ S_LPR = 40  # 3 + 3: the fast (recover_tau_s) quasi-inertial accel low-pass of a
 S_REC_CONF = 46  # 1 once the fast low-pass has confirmed a gross inclination error (> recover_confirm_rad)
 S_RAIL = 47  # 3: the last saturation's railed axes (signed, global frame, summed): the missed rotation's axis
 S_AXIS_OK = 50  # 1 once the railed-axis fix has brought the field into agreement (no fast gains this recovery)
-N_STATE = 51
+S_AXIS_ANGLE = 51  # the railed-axis fix applied so far (rad about S_RAIL), kept only if the field then agrees
+N_STATE = 52
 
 
 def _gain(dt: float, tau: float) -> float:
@@ -255,7 +256,7 @@ def _coefficients(params: FilterParams, rate_hz: float) -> Array:
     c[C_DIP_ACC] = params.mag_dip_acc
     c[C_DIP_ACC_TOL] = params.mag_dip_acc_tol_g
     c[C_AXIS] = params.recover_axis
-    c[C_AXIS_N] = params.recover_axis_s / dt
+    c[C_AXIS_N] = math.ceil(params.recover_axis_s / dt)  # a whole number of samples: its last one is judged
     c[C_K_AXIS] = _gain(dt, params.recover_axis_tau_s)
     c[C_AXIS_DONE] = params.recover_axis_done_rad
     c[C_AXIS_CONE] = params.recover_axis_cone_rad
@@ -502,9 +503,11 @@ def _field_angle(s: Array, q: Quat, mag: Vec3) -> float:
 def _railed_axis_fix(c: Array, s: Array, q: Quat, mag: Vec3) -> tuple[Quat, bool]:
     """Recovery's first step: turn the estimate about the last saturation's railed axis by part of the angle that
     maps the reference field onto the measured field seen through the estimate. The axis is held in the global
-    frame, where an error the gyro left stays put while the device goes on turning. Nothing when the field's norm
-    is off, when either field is too close to the axis to show an angle about it, or when they differ along it
-    (the error is not about that axis alone). Returns the estimate and whether it was turned."""
+    frame, where an error the gyro left stays put while the device goes on turning. The turn is summed in
+    ``S_AXIS_ANGLE``, to be taken back if the field does not agree at the window's end (the error was then not about
+    that axis). Nothing when the field's norm is off, when either field is too close to the axis to show an angle
+    about it, or when the field's angle to the axis changed (a turn about the axis keeps it). Returns the estimate
+    and whether it was turned."""
     u = _get3(s, S_RAIL)
     un = _norm3(u)
     ref = s[S_MAG_NORM]
@@ -521,8 +524,16 @@ def _railed_axis_fix(c: Array, s: Array, q: Quat, mag: Vec3) -> tuple[Quat, bool
         return q, False
     cross = (p[1] * m[2] - p[2] * m[1], p[2] * m[0] - p[0] * m[2], p[0] * m[1] - p[1] * m[0])
     angle = -math.atan2(_dot(u, cross), _dot(p, m)) * c[C_K_AXIS]
-    r = _from_rotvec((u[0] * angle, u[1] * angle, u[2] * angle))
-    return _normalized(_qmul(r, q)), True
+    s[S_AXIS_ANGLE] += angle
+    return _about_rail(s, q, angle), True
+
+
+@njit(cache=True)
+def _about_rail(s: Array, q: Quat, angle: float) -> Quat:
+    """The estimate q turned (globally) by ``angle`` about the last saturation's railed axis."""
+    u = _get3(s, S_RAIL)
+    f = angle / _norm3(u)
+    return _normalized(_qmul(_from_rotvec((u[0] * f, u[1] * f, u[2] * f)), q))
 
 
 @njit(cache=True)
@@ -599,6 +610,10 @@ def _run(gyr: Array, acc: Array, mag: Array, c: Array, s: Array, out: Array) -> 
         gi = (gyr[i, 0], gyr[i, 1], gyr[i, 2])
         sat = abs(gi[0]) >= c[C_SAT] or abs(gi[1]) >= c[C_SAT] or abs(gi[2]) >= c[C_SAT]
         if sat:  # the integrated rotation is wrong by an unknown amount: recover once the gyro is back in range
+            if s[S_AXIS_ANGLE] != 0.0:  # railed again before the field confirmed the fix: take it back
+                q_back = _about_rail(s, _get_q(s), -s[S_AXIS_ANGLE])
+                s[S_Q], s[S_Q + 1], s[S_Q + 2], s[S_Q + 3] = q_back
+                s[S_AXIS_ANGLE] = 0.0
             if s[S_REC_N] >= c[C_AXIS_N]:  # a new saturation, not the same one resumed
                 _set3(s, S_RAIL, (0.0, 0.0, 0.0))
             s[S_AXIS_OK] = 0.0
@@ -621,11 +636,17 @@ def _run(gyr: Array, acc: Array, mag: Array, c: Array, s: Array, out: Array) -> 
             acc_ok = not sat and an > 0.0
             s[S_REC_N] += 0.0 if sat else 1.0
         axis_fixed = False
-        axis_window = recovering and not sat and has_mag and c[C_AXIS] != 0.0 and s[S_REC_N] <= c[C_AXIS_N]
-        if axis_window:
-            q, axis_fixed = _railed_axis_fix(c, s, q, m)
-            if axis_fixed and s[S_REC_N] >= c[C_AXIS_N] and _field_angle(s, q, m) <= c[C_AXIS_DONE]:
-                s[S_AXIS_OK] = 1.0
+        if recovering and not sat and c[C_AXIS] != 0.0 and s[S_REC_N] <= c[C_AXIS_N]:
+            if has_mag:
+                q, axis_fixed = _railed_axis_fix(c, s, q, m)
+            if s[S_REC_N] == c[C_AXIS_N] and s[S_AXIS_ANGLE] != 0.0:  # the window's end: keep the fix or take it back
+                ref = s[S_MAG_NORM]
+                if (has_mag and abs(_norm3(m) - ref) <= c[C_MAG_NORM] * ref
+                        and _field_angle(s, q, m) <= c[C_AXIS_DONE]):
+                    s[S_AXIS_OK] = 1.0
+                else:
+                    q = _about_rail(s, q, -s[S_AXIS_ANGLE])
+                s[S_AXIS_ANGLE] = 0.0
         mag_ok = has_mag and not sat and _mag_usable(c, s, q, m, a, recovering)
         s[S_MAG_DIST] = 0.0 if mag_ok or not has_mag else 1.0
         gross = axis_fixed  # this sample's correction fixes a (confirmed) gross error: not evidence of gyro bias
