@@ -36,7 +36,7 @@ from orient2_core.model.frames import ENU_FROM_NED  # noqa: E402
 
 BROAD = REPO.parent / "shared" / "data" / "broad"
 #: the improvements of FilterParams that switch off, for the ablation
-FEATURES = ("decouple", "acc_lpf", "bias_est", "rest", "mag_gate", "adaptive", "mag_dip_acc", "recover")
+FEATURES = ("decouple", "acc_lpf", "bias_est", "rest", "mag_gate", "adaptive", "mag_dip_acc", "mag_innov", "recover")
 GOALS = {"undisturbed": 1.25, "disturbed": 1.5}
 THROUGHPUT_GOAL = 0.5
 DEVICE_RATE_HZ = 256.0

@@ -124,6 +124,37 @@ def test_mag_gating_rejects_a_disturbance() -> None:
     assert np.max(angle_deg(ungated, Q_TILTED)) > 10.0
 
 
+def test_a_field_that_turns_the_heading_grossly_is_not_used_even_with_the_right_norm_and_dip() -> None:
+    # a disturbance that happens to keep the field's norm and dip but turns it 90° about the vertical (as a steel
+    # object's field, added to the earth's, can at some points): the heading gate keeps the estimate; without it
+    # the heading follows the wrong field. A turning device, so the gyro keeps the heading meanwhile.
+    rate, n = 256.0, 2560
+    q_true, gyr, acc, mag = rotating(Q_TILTED, np.radians([0.0, 0.0, 15.0]), rate, 3 * n)
+    turned = quat.rotate(quat.conjugate(q_true[n:2 * n]), quat.rotate(quat.from_rotvec([0.0, 0.0, np.pi / 2]),
+                                                                       FIELD_NED))
+    mag[n:2 * n] = turned
+    gated = angle_deg(estimate_orientation(gyr, acc, mag, rate), q_true)
+    ungated = angle_deg(estimate_orientation(gyr, acc, mag, rate, mag_innov=False), q_true)
+    assert np.max(gated) < 1.0 and np.max(ungated[n:2 * n]) > 40.0  # measured 0.0° and ~60°
+
+
+def test_the_heading_gate_widens_so_a_drifted_heading_is_corrected() -> None:
+    # 60 s with the field rejected (a magnet: norm off) and a gyro bias the filter has not learnt: the heading
+    # drifts 60°; once the clean field is back, the gate has widened by 1 °/s and lets it correct the heading
+    rate, n = 256.0, 2560
+    gyr, acc, mag = at_rest(Q_TILTED, 10 * n)
+    gyr += quat.rotate(quat.conjugate(Q_TILTED), np.radians([0.0, 0.0, 1.0]))  # 1 °/s about the vertical
+    t = np.arange(6 * n) / rate
+    mag[n:7 * n] *= (1.5 + 0.3 * np.sin(2 * np.pi * 0.5 * t))[:, None]  # never steady: no new reference adopted
+    f = OrientationFilter(rate, FilterParams(bias_est=False, rest=False))
+    err = angle_deg(f.update(gyr, acc, mag), Q_TILTED)
+    ungated = angle_deg(estimate_orientation(gyr, acc, mag, rate, bias_est=False, rest=False, mag_innov=False),
+                        Q_TILTED)
+    assert err[7 * n - 1] > 60.0  # drifted 65° while the field was off
+    # back at once, as without the gate: 27° after 10 s, then the bias's steady 9° (1 °/s times tau_mag)
+    assert not f.mag_disturbed and np.max(np.abs(err[7 * n:] - ungated[7 * n:])) < 0.1 and err[-1] < 12.0
+
+
 def test_decoupling_keeps_inclination_under_magnetic_disturbance() -> None:
     rate = 256.0
     gyr, acc, mag = at_rest(Q_TILTED, int(rate * 20))

@@ -46,7 +46,11 @@ class FilterParams:
       ``bias_motion_max_rad_s``, clipped to ``bias_max_rad_s``; ``rest``: at rest the bias is the low-passed gyro.
     - ``mag_gate``: a field whose norm or dip leaves the learned reference is not used for heading; a new steady
       field becomes the reference after ``mag_new_s``; every field is accepted for ``mag_first_s`` after start.
-      ``mag_dip_acc``: the dip may also be judged against the accelerometer's down direction.
+      ``mag_dip_acc``: the dip may also be judged against the accelerometer's down direction. ``mag_innov``: a field
+      whose norm and dip match (seen through an estimate whose inclination it thereby confirms) but which would turn
+      the heading by more than ``mag_innov_tol_rad`` is a disturbance that matched them by chance, not used; the
+      tolerance widens by ``mag_innov_rate_rad_s`` per second since a field last agreed, so a heading that drifted
+      while unaided is still corrected.
     - ``adaptive``: the heading gain starts as a running mean and decays to its steady value.
     - ``recover`` (needs ``decouple`` and ``gyro_range_rad_s``): after a saturated gyro, the field is judged by its
       norm only for ``recover_s``; once a detector low-pass shows the inclination ``recover_confirm_rad`` off,
@@ -114,6 +118,12 @@ class FilterParams:
     #: (|a| within ``mag_dip_acc_tol_g`` of 1 g), matches the reference, so a wrong estimate cannot lock it out.
     mag_dip_acc: bool = True
     mag_dip_acc_tol_g: float = 0.05
+    mag_innov: bool = True
+    #: far beyond what a right estimate sees (a few degrees), and a partly disturbed field's heading (10-30°), which
+    #: still helps a drifting gyro
+    mag_innov_tol_rad: float = math.radians(45.0)
+    #: how fast the heading may drift while no field agrees with it (a residual gyro bias, rad/s)
+    mag_innov_rate_rad_s: float = math.radians(1.0)
     recover_axis: bool = True
     recover_axis_s: float = 0.25
     #: the missed angle is taken up with this time constant (s): the magnetometer's noise averaged over a few
@@ -158,8 +168,9 @@ class FilterParams:
  C_K_BIAS, C_BIAS_MAX, C_REST, C_REST_N, C_K_REST, C_REST_GYR, C_REST_ACC, C_K_REST_BIAS, C_MAG_GATE, C_MAG_NORM,
  C_MAG_DIP, C_K_MAG_REF, C_MAG_NEW_N, C_ADAPTIVE, C_MAG_FIRST_N, C_BIAS_MOTION, C_SAT, C_REC_N,
  C_DIP_ACC, C_DIP_ACC_TOL, C_K_REC, C_RB0, C_RB1, C_RB2, C_RA1, C_RA2, C_QS_N, C_QS_ACC, C_QS_GYR,
- C_REC_CONF, C_AXIS, C_AXIS_N, C_K_AXIS, C_AXIS_DONE, C_AXIS_CONE, C_QS_MAX_N) = range(50)
-N_COEF = 50
+ C_REC_CONF, C_AXIS, C_AXIS_N, C_K_AXIS, C_AXIS_DONE, C_AXIS_CONE, C_QS_MAX_N, C_INNOV, C_INNOV_TOL,
+ C_INNOV_RATE) = range(53)
+N_COEF = 53
 #: a gyro axis reading beyond this fraction of the full scale counts as saturated (the ADC rails at the full scale
 #: give the calibrated range within the per-axis scale errors, a few per cent).
 SATURATION_FRACTION = 0.97
@@ -195,7 +206,8 @@ S_REC_CONF = 46  # 1 once the fast low-pass has confirmed a gross inclination er
 S_RAIL = 47  # 3: the last saturation's railed axes (signed, global frame, summed): the missed rotation's axis
 S_AXIS_OK = 50  # 1 once the railed-axis fix has brought the field into agreement (no fast gains this recovery)
 S_AXIS_ANGLE = 51  # the railed-axis fix applied so far (rad about S_RAIL), kept only if the field then agrees
-N_STATE = 52
+S_UNCONF_N = 52  # samples since a field last agreed with the estimate's heading (within mag_innov_tol_rad)
+N_STATE = 53
 
 
 def _gain(dt: float, tau: float) -> float:
@@ -260,6 +272,9 @@ def _coefficients(params: FilterParams, rate_hz: float) -> Array:
     c[C_K_AXIS] = _gain(dt, params.recover_axis_tau_s)
     c[C_AXIS_DONE] = params.recover_axis_done_rad
     c[C_AXIS_CONE] = params.recover_axis_cone_rad
+    c[C_INNOV] = params.mag_innov
+    c[C_INNOV_TOL] = params.mag_innov_tol_rad
+    c[C_INNOV_RATE] = params.mag_innov_rate_rad_s * dt
     return c
 
 
@@ -435,6 +450,7 @@ def _initialise(c: Array, s: Array, acc: Vec3, mag: Vec3, has_mag: bool) -> None
     else:
         s[S_MAG_NORM] = 0.0
     s[S_CAND_N] = 0.0
+    s[S_UNCONF_N] = 0.0
     s[S_N] = 0.0
     s[S_REC_N] = c[C_REC_N]
     s[S_MAG_ADAPT] = c[C_ADAPTIVE]
@@ -449,6 +465,7 @@ def _mag_usable(c: Array, s: Array, q: Quat, mag: Vec3, acc: Vec3, recovering: b
         s[S_MAG_NORM], s[S_MAG_DIP], s[S_CAND_NORM], s[S_CAND_DIP] = norm, dip, norm, dip
     if c[C_MAG_GATE] == 0.0:
         return True
+    s[S_UNCONF_N] += 1.0
     norm_ok = abs(norm - s[S_MAG_NORM]) <= c[C_MAG_NORM] * s[S_MAG_NORM]
     if recovering:  # the estimate is known to be wrong, so is the dip seen through it: judge the norm, learn nothing
         return norm_ok
@@ -456,14 +473,23 @@ def _mag_usable(c: Array, s: Array, q: Quat, mag: Vec3, acc: Vec3, recovering: b
         k = 1.0 / max(s[S_N], 1.0)
         s[S_MAG_NORM] += k * (norm - s[S_MAG_NORM])
         s[S_MAG_DIP] += k * (dip - s[S_MAG_DIP])
+        s[S_UNCONF_N] = 0.0
         return True
     ok = norm_ok and abs(dip - s[S_MAG_DIP]) <= c[C_MAG_DIP]
+    seen_ok = ok  # the dip seen through the estimate matches: its inclination is consistent with the field
     an = _norm3(acc)
     if norm_ok and not ok and c[C_DIP_ACC] != 0.0 and an > 0.0 and abs(an - c[C_G]) <= c[C_DIP_ACC_TOL] * c[C_G]:
         # the dip against the accelerometer's down (-acc): independent of the estimate, so a wrong inclination
         # cannot lock a clean field out
         dip = math.asin(max(-1.0, min(1.0, -_dot(mag, acc) / (norm * an))))
         ok = abs(dip - s[S_MAG_DIP]) <= c[C_MAG_DIP]
+    if seen_ok and c[C_INNOV] != 0.0:  # ... and the heading it would give (FilterParams.mag_innov)
+        mg = _rot(q, mag)
+        innov = abs(math.atan2(mg[1], mg[0]))
+        if innov <= c[C_INNOV_TOL]:
+            s[S_UNCONF_N] = 0.0
+        elif innov > c[C_INNOV_TOL] + c[C_INNOV_RATE] * s[S_UNCONF_N]:
+            return False
     if ok:
         k = c[C_K_MAG_REF]
         s[S_MAG_NORM] += k * (norm - s[S_MAG_NORM])
