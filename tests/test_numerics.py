@@ -95,6 +95,12 @@ def test_block_tridiagonal_solve_matches_a_banded_solve() -> None:
                 ab[u + i - j, j] = dense[i, j]
         ref = solve_banded((u, u), ab, rhs.reshape(m * k, 2)).reshape(m, k, 2)
         np.testing.assert_allclose(numerics.solve_block_tridiagonal(lower, diag, upper, rhs), ref, atol=1e-10)
+        # reduced once, solved for other right-hand sides in turn: each the same as its own one-off solve
+        system = numerics.BlockTridiagonal(lower, diag, upper)
+        for other in (rhs, RNG.normal(size=(m, k, 2)), RNG.normal(size=(m, k, 1))):
+            x = system.solve(other)
+            np.testing.assert_array_equal(x, numerics.solve_block_tridiagonal(lower, diag, upper, other))
+            np.testing.assert_allclose(dense @ x.reshape(m * k, -1), other.reshape(m * k, -1), atol=1e-10)
 
 
 def test_levenberg_marquardt_finds_scipys_minimum_of_an_ellipsoid_fit() -> None:

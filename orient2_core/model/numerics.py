@@ -21,6 +21,7 @@ from numpy.typing import ArrayLike, NDArray
 from orient2_core.model import quat
 
 __all__ = [
+    "BlockTridiagonal",
     "CubicSpline",
     "LeastSquaresResult",
     "RotationSpline",
@@ -43,44 +44,66 @@ def solve_block_tridiagonal(lower: Array, diag: Array, upper: Array, rhs: Array)
 
     ``diag`` (m, k, k), ``lower`` and ``upper`` (m − 1, k, k), ``rhs`` (m, k, r). Block cyclic reduction: log₂ m
     vectorised levels (no loop over the m blocks), stable for the block diagonally dominant systems of splines.
+    To solve one matrix for several right-hand sides in turn, keep its :class:`BlockTridiagonal`.
     """
-    m = diag.shape[0]
-    if m == 1:
-        return np.linalg.solve(diag[0], rhs[0])[None]
-    k = diag.shape[1]
-    zero = np.zeros((1, k, k))
-    a = np.concatenate([zero, lower])  # a[i] multiplies x[i-1]
-    c = np.concatenate([upper, zero])  # c[i] multiplies x[i+1]
-    d, b = diag, rhs
-    even, odd = slice(0, None, 2), slice(1, None, 2)
-    d_odd_inv = np.linalg.inv(d[odd])
-    # equation i (even) minus α_i × equation i−1 and β_i × equation i+1 (both odd) leaves only even unknowns
-    alpha = np.zeros_like(d[even])
-    beta = np.zeros_like(d[even])
-    n_even = alpha.shape[0]
-    alpha[1:] = -a[even][1:] @ d_odd_inv[: n_even - 1]
-    n_beta = min(n_even, d_odd_inv.shape[0])
-    beta[:n_beta] = -c[even][:n_beta] @ d_odd_inv[:n_beta]
-    a_odd, c_odd, b_odd = a[odd], c[odd], b[odd]
-    d2 = d[even].copy()
-    b2 = b[even].copy()
-    a2 = np.zeros_like(d2)
-    c2 = np.zeros_like(d2)
-    d2[1:] += alpha[1:] @ c_odd[: n_even - 1]
-    b2[1:] += alpha[1:] @ b_odd[: n_even - 1]
-    a2[1:] = alpha[1:] @ a_odd[: n_even - 1]
-    d2[:n_beta] += beta[:n_beta] @ a_odd[:n_beta]
-    b2[:n_beta] += beta[:n_beta] @ b_odd[:n_beta]
-    c2[:n_beta] = beta[:n_beta] @ c_odd[:n_beta]
-    x_even = solve_block_tridiagonal(a2[1:], d2, c2[:-1], b2)
-    x = np.empty_like(rhs)
-    x[even] = x_even
-    n_odd = d_odd_inv.shape[0]
-    right = np.zeros_like(b_odd)
-    has_right = min(n_odd, n_even - 1)
-    right[:has_right] = c_odd[:has_right] @ x_even[1:has_right + 1]
-    x[odd] = d_odd_inv @ (b_odd - a_odd @ x_even[:n_odd] - right)
-    return x
+    return BlockTridiagonal(lower, diag, upper).solve(rhs)
+
+
+class BlockTridiagonal:
+    """A block tridiagonal matrix (as :func:`solve_block_tridiagonal`) reduced once: every level's inverted odd
+    blocks and elimination factors are kept, so :meth:`solve` only carries a right-hand side through them (the same
+    arithmetic, in the same order, as the one-off solve)."""
+
+    def __init__(self, lower: Array, diag: Array, upper: Array) -> None:
+        m = diag.shape[0]
+        self._diag = diag
+        if m == 1:
+            return
+        k = diag.shape[1]
+        zero = np.zeros((1, k, k))
+        a = np.concatenate([zero, lower])  # a[i] multiplies x[i-1]
+        c = np.concatenate([upper, zero])  # c[i] multiplies x[i+1]
+        d = diag
+        even, odd = slice(0, None, 2), slice(1, None, 2)
+        self._d_odd_inv = d_odd_inv = np.linalg.inv(d[odd])
+        # equation i (even) minus α_i × equation i−1 and β_i × equation i+1 (both odd) leaves only even unknowns
+        alpha = np.zeros_like(d[even])
+        beta = np.zeros_like(d[even])
+        self._n_even = n_even = alpha.shape[0]
+        alpha[1:] = -a[even][1:] @ d_odd_inv[: n_even - 1]
+        self._n_beta = n_beta = min(n_even, d_odd_inv.shape[0])
+        beta[:n_beta] = -c[even][:n_beta] @ d_odd_inv[:n_beta]
+        self._alpha, self._beta = alpha, beta
+        self._a_odd, self._c_odd = a_odd, c_odd = a[odd], c[odd]
+        d2 = d[even].copy()
+        a2 = np.zeros_like(d2)
+        c2 = np.zeros_like(d2)
+        d2[1:] += alpha[1:] @ c_odd[: n_even - 1]
+        a2[1:] = alpha[1:] @ a_odd[: n_even - 1]
+        d2[:n_beta] += beta[:n_beta] @ a_odd[:n_beta]
+        c2[:n_beta] = beta[:n_beta] @ c_odd[:n_beta]
+        self._even = BlockTridiagonal(a2[1:], d2, c2[:-1])
+
+    def solve(self, rhs: Array) -> Array:
+        """``x`` (m, k, r) for ``rhs`` (m, k, r)."""
+        if self._diag.shape[0] == 1:
+            return np.linalg.solve(self._diag[0], rhs[0])[None]
+        even, odd = slice(0, None, 2), slice(1, None, 2)
+        n_even, n_beta = self._n_even, self._n_beta
+        b_odd = rhs[odd]
+        b2 = rhs[even].copy()
+        b2[1:] += self._alpha[1:] @ b_odd[: n_even - 1]
+        b2[:n_beta] += self._beta[:n_beta] @ b_odd[:n_beta]
+        x_even = self._even.solve(b2)
+        x = np.empty_like(rhs)
+        x[even] = x_even
+        a_odd, c_odd = self._a_odd, self._c_odd
+        n_odd = self._d_odd_inv.shape[0]
+        right = np.zeros_like(b_odd)
+        has_right = min(n_odd, n_even - 1)
+        right[:has_right] = c_odd[:has_right] @ x_even[1:has_right + 1]
+        x[odd] = self._d_odd_inv @ (b_odd - a_odd @ x_even[:n_odd] - right)
+        return x
 
 
 def sqrtm_spd(a: ArrayLike) -> Array:
@@ -322,10 +345,11 @@ class RotationSpline:
         b0[0] -= 2.0 / dt[0] * a_inv[0] @ first
         b0[-1] -= 2.0 / dt[-1] * a[-1] @ rates[-1]
         rates = rates.copy()
+        system = BlockTridiagonal(lower, diag, upper)  # the same matrix every iteration: reduced once
         for _ in range(self.MAX_ITERATIONS):
             rotvecs_dot = np.einsum("ijk,ik->ij", a, rates)
             b = b0 - _acceleration_nonlinear_term(rotvecs[:-1], rotvecs_dot[:-1])
-            new = solve_block_tridiagonal(lower, diag, upper, b[:, :, None])[:, :, 0]
+            new = system.solve(b[:, :, None])[:, :, 0]
             delta = np.abs(new - rates[:-1])
             rates[:-1] = new
             if np.all(delta < self.TOL * (1.0 + np.abs(new))):
