@@ -213,12 +213,17 @@ def test_corrupt_eeprom_is_kept_aside_and_reformatted(tmp_path: Path) -> None:
     assert eeprom.load(path).config.device_id == 3
 
 
-def test_chunk_sizes_and_rollbacks_on_a_drifting_frame_grid_do_not_change_a_sample(monkeypatch) -> None:
+@pytest.mark.parametrize("bias_walk", [0.0, 0.02])
+def test_chunk_sizes_and_rollbacks_on_a_drifting_frame_grid_do_not_change_a_sample(monkeypatch,
+                                                                                   bias_walk: float) -> None:
     # the TDMA pattern: a sample per 64 Hz frame on a clock 40 ppm off, the sample clock re-phased whenever it drifted
-    # 20 µs off the sync; the chunks computed ahead (sized to the expected phase, rolled back at each re-phase) must
-    # give exactly what one tick at a time gives
+    # 20 µs off the sync; the chunks computed ahead (sized to the expected phase, rolled back at each re-phase: the
+    # sensors resumed from what the chunk kept, or, with a gyro bias random walk, sampled again) must give exactly
+    # what one tick at a time gives
     def run() -> tuple[list, list, object]:
         d = _calibrated(8, servo_pitch_track(4.5))
+        if bias_walk:
+            d.sensors.gyro.with_bias_drift(np.radians(bias_walk), seed=3)
         d.capture_raw(True)
         taken = [d.sample_at(k / 64.0 * (1.0 + 40e-6) + (k % 5) * 0.7e-6, 20e-6) for k in range(1, 260)]
         return taken, d.outputs(), d.raw_samples()

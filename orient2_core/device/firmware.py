@@ -78,6 +78,8 @@ class _Chunk:
     state: Any
     raw: tuple[Any, Any, Any] = ()
     q_int16: NDArray[np.int16] = field(default_factory=lambda: np.zeros((0, 4), np.int16))
+    #: the sensors' analogue filter outputs over the chunk (``SensorBoard.lowpassed``), for :meth:`Device._settle`
+    lowpassed: tuple[Any, Any, Any] | None = None
     done: int = 0
     raw_from: int = 0
     times: list[float] = field(default_factory=list)
@@ -405,6 +407,7 @@ class Device(SupplyMixin):
         chunk = _Chunk(first, local, world - self._power_on_s, (sig.gyr_rad_s, sig.acc_m_s2, sig.mag_ut),
                        _snapshot(self.sensors, self.filter))
         chunk.raw, chunk.q_int16 = self._sense(chunk, n)
+        chunk.lowpassed = self.sensors.lowpassed()
         valid = chunk.since_power_on_s >= GYRO_STARTUP_S
         chunk.times, chunk.valid = local.tolist(), valid.tolist()
         chunk.emit = (valid & ((first + np.arange(n)) % self._image.config.output_divisor == 0)).tolist()
@@ -464,7 +467,20 @@ class Device(SupplyMixin):
             return
         _restore(self.sensors, self.filter, chunk.state)
         if chunk.done:
-            self._sense(chunk, chunk.done)
+            self._resume(chunk, chunk.done)
+
+    def _resume(self, chunk: _Chunk, n: int) -> None:
+        """From the chunk's start state, the sensors and the filter where its first ``n`` ticks left them: the
+        sensors from what the chunk kept (``SensorBoard.resume_within``: no sampling again), the filter run again
+        over those ticks' raw counts, as :meth:`_sense` fed it; else :meth:`_sense` over them again."""
+        if chunk.lowpassed is None or not self.sensors.resume_within(chunk.lowpassed, n):
+            self._sense(chunk, n)
+            return
+        valid = chunk.since_power_on_s[:n] >= GYRO_STARTUP_S
+        if valid.any():
+            cal = self._image.calibration
+            g, a, m = (x[:n][valid] for x in chunk.raw)
+            self.filter.update(cal.gyro.to_units(g), cal.accel.to_units(a), cal.mag.to_units(m))
 
     # --- link-layer adapters (mac.TdmaNetwork) -------------------------------------------------------------------
     firmware_version = 0x0100

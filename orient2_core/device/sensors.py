@@ -133,6 +133,8 @@ class SensorModel:
     bandwidth_hz: Array
     errors: AxisErrors = field(default_factory=AxisErrors)
     _lp_state: Array | None = field(default=None, init=False, repr=False)
+    #: the low-pass filter's outputs over the last block sampled (its state after each of those samples)
+    _lp_block: Array | None = field(default=None, init=False, repr=False)
 
     @property
     def counts_per_unit(self) -> float:
@@ -146,7 +148,7 @@ class SensorModel:
 
     def reset(self) -> None:
         """Forget the analogue filter's state (as at power-up)."""
-        self._lp_state = None
+        self._lp_state = self._lp_block = None
 
     def noise_sigma(self, rate_hz: float) -> Array:
         """Per-sample white-noise σ (3,) in units: density × √(noise bandwidth), the one-pole's π/2·f₋₃dB."""
@@ -158,6 +160,7 @@ class SensorModel:
         if self._lp_state is None:
             self._lp_state = x[0].copy() if len(x) else np.zeros(3)
         out = _one_pole(np.ascontiguousarray(x), alpha, self._lp_state)
+        self._lp_block = out
         if len(x):
             self._lp_state = out[-1].copy()
         return out
@@ -370,6 +373,24 @@ class SensorBoard:
         a = self.accel.sample(acc_m_s2, rate_hz, self.rngs[1])
         m = self.mag.sample(mag_ut, rate_hz, self.rngs[2], set_reset=set_reset)
         return g, a, m
+
+    def lowpassed(self) -> tuple[Array, Array, Array] | None:
+        """The analogue filters' outputs (gyro, accel, mag) over the block :meth:`sample` took last, for
+        :meth:`resume_within`; None before any."""
+        blocks = (self.gyro._lp_block, self.accel._lp_block, self.mag._lp_block)
+        return None if any(b is None for b in blocks) else blocks  # type: ignore[return-value]
+
+    def resume_within(self, lowpassed: tuple[Array, Array, Array], n: int) -> bool:
+        """Back at the state a block was sampled from, go where sampling only its first ``n`` samples would have
+        left the sensors, without sampling again: each analogue filter at its output after sample ``n``
+        (``lowpassed``: :meth:`lowpassed` after that block) and each noise stream ``n`` samples on (the same draws,
+        discarded). False, having changed nothing, when a gyro bias random walk runs (its path is not kept)."""
+        if self.gyro.bias_walk_rad_s_per_sqrt_s > 0 and self.gyro.walk_rng is not None:
+            return False
+        for model, out, rng in zip((self.gyro, self.accel, self.mag), lowpassed, self.rngs, strict=True):
+            model._lp_state = out[n - 1].copy()
+            rng.standard_normal((n, 3))
+        return True
 
     def nominal_calibration(self) -> DeviceCalibration:
         return DeviceCalibration(self.gyro.nominal_calibration(), self.accel.nominal_calibration(),
