@@ -116,3 +116,13 @@ def test_int16_codec_precision_and_sign():
 
 def test_normalize_zero_is_identity():
     np.testing.assert_array_equal(quat.normalize(np.zeros((2, 4))), quat.identity((2,)))
+
+
+def test_cross_is_numpys_cross_to_the_bit_with_broadcasting():
+    for sa, sb in (((1000, 3), (1000, 3)), ((50, 1, 3), (50, 2, 3)), ((7, 3), (3,)), ((3,), (3,)), ((4, 5, 3), (5, 3))):
+        a = RNG.normal(size=sa) * 10.0 ** RNG.uniform(-6, 6, size=sa)
+        b = RNG.normal(size=sb)
+        ours, ref = quat.cross(a, b), np.cross(a, b)
+        assert ours.shape == ref.shape
+        np.testing.assert_array_equal(ours, ref)
+    np.testing.assert_array_equal(quat.cross(np.array([1.0, 0, 0]), np.array([0.0, 1, 0])), [0, 0, 1])

@@ -190,7 +190,7 @@ def _ppoly_eval(breaks: Array, coeffs: Array, t: Array, order: int, i: Array | N
     ``order``-th derivative at ``t``; outside the breaks the end pieces extend. ``i``: the pieces, if known."""
     i = _pieces(breaks, t) if i is None else i
     h = (t - breaks[i]).reshape((-1,) + (1,) * (coeffs.ndim - 2))
-    c3, c2, c1, c0 = (coeffs[k][i] for k in range(4))
+    c3, c2, c1, c0 = coeffs[:, i]
     if order == 0:
         return ((c3 * h + c2) * h + c1) * h + c0
     if order == 1:
@@ -293,9 +293,9 @@ def _acceleration_nonlinear_term(rv: Array, rv_dot: Array) -> Array:
     """The part of the angular acceleration that the rotation vector's first derivative alone contributes."""
     n = np.linalg.norm(rv, axis=1)
     dp = np.sum(rv * rv_dot, axis=1)[:, None]
-    cp = np.cross(rv, rv_dot)
-    ccp = np.cross(rv, cp)
-    dccp = np.cross(rv_dot, cp)
+    cp = quat.cross(rv, rv_dot)
+    ccp = quat.cross(rv, cp)
+    dccp = quat.cross(rv_dot, cp)
     big = n > 1e-4
     nb = np.where(big, n, 1.0)
     k1 = np.where(big, (-nb * np.sin(nb) - 2.0 * (np.cos(nb) - 1.0)) / nb**4, 1.0 / 12.0 - n**2 / 180.0)

@@ -27,6 +27,7 @@ __all__ = [
     "INT16_SCALE",
     "angle_between",
     "conjugate",
+    "cross",
     "decode_int16",
     "encode_int16",
     "error_angles",
@@ -82,8 +83,8 @@ def multiply(p: ArrayLike, q: ArrayLike) -> Array:
     """Hamilton product ``p ⊗ q`` (apply ``q`` first, then ``p``), broadcasting."""
     p = _as_quat(p)
     q = _as_quat(q)
-    pw, px, py, pz = np.moveaxis(p, -1, 0)
-    qw, qx, qy, qz = np.moveaxis(q, -1, 0)
+    pw, px, py, pz = p[..., 0], p[..., 1], p[..., 2], p[..., 3]
+    qw, qx, qy, qz = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     return np.stack(
         [
             pw * qw - px * qx - py * qy - pz * qz,
@@ -107,8 +108,17 @@ def rotate(q: ArrayLike, v: ArrayLike) -> Array:
     v = np.asarray(v, dtype=np.float64)
     w = q[..., :1]
     u = q[..., 1:]
-    t = 2.0 * np.cross(u, v)
-    return v + w * t + np.cross(u, t)
+    t = 2.0 * cross(u, v)
+    return v + w * t + cross(u, t)
+
+
+_NEXT, _AFTER = [1, 2, 0], [2, 0, 1]
+
+
+def cross(a: Array, b: Array) -> Array:
+    """``np.cross`` of 3-vectors along the last axis (broadcasting), with its arithmetic (``a₁b₂ − a₂b₁``, …)
+    in a few array operations instead of its general-purpose set-up (it runs for every block the sensors take)."""
+    return a[..., _NEXT] * b[..., _AFTER] - a[..., _AFTER] * b[..., _NEXT]
 
 
 def to_matrix(q: ArrayLike) -> Array:
