@@ -102,6 +102,31 @@ def test_compact_codec_scalar_and_array_forms_agree_and_reject_a_zero_quaternion
         P.encode(P.Packet(P.Orientation((0, 0, 0, 0), 1)))
 
 
+def test_a_devices_sample_encoded_and_decoded_directly_equals_the_general_codec():
+    # encode_orientation (the MAC's per-frame path) gives encode()'s bytes; decode's shortcut for them gives the
+    # payload's own unpack; both for arrays and tuples, compact or not, times past the 24/32-bit wrap
+    rng = np.random.default_rng(9)
+    q = quat.encode_int16(rng.normal(size=(3000, 4)))
+    times = rng.integers(0, 2**40, 3000)
+    for k, (row, t) in enumerate(zip(q, times.tolist(), strict=True)):
+        compact, src = k % 3 != 0, 1 + k % 254
+        packet = P.Packet(P.Orientation(tuple(row), t % 2**32 if not compact else t, compact), src=src)
+        wire = P.encode(packet)
+        assert P.encode_orientation(src, row if k % 2 else tuple(row.tolist()), packet.payload.sample_time_us,
+                                    compact) == wire
+        body = wire[3:-2]
+        assert P.decode(wire) == P.Packet(P.Orientation.unpack(wire[1], body), src=src)
+    with pytest.raises(ProtocolError, match="not a quaternion"):
+        P.encode_orientation(1, (0, 0, 0, 0), 5)
+    with pytest.raises(ProtocolError):
+        P.encode_orientation(300, (32767, 0, 0, 0), 5)
+    spare = bytearray(P.encode_orientation(1, (32767, 0, 0, 0), 5))
+    spare[8] |= 0x80
+    spare[-2:] = P.crc16(bytes(spare[:-2])).to_bytes(2, "big")
+    with pytest.raises(ProtocolError, match="spare bit"):
+        P.decode(bytes(spare))
+
+
 def test_unwrap_picks_the_nearest_value():
     assert P.unwrap(3, 16, 65530) == 65539
     assert P.unwrap(65530, 16, 3) == -6

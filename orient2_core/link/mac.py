@@ -722,8 +722,8 @@ class DeviceMac:
             # (riding through more missed syncs than the layout planned for, slot 0 may be too close: skip it,
             # never send late)
             t_s, q = out
-            packet = _data_packet(self.address, q, round(float(t_s) * 1e6), self.config.compact)
-            self._at_local(slot_local - lead_s, lambda: self._send_slot(packet))
+            wire = P.encode_orientation(self.address, q, round(float(t_s) * 1e6), self.config.compact)
+            self._at_local(slot_local - lead_s, lambda: self._send_slot(wire))
         elif self._dead:
             self._shut_down()
             return
@@ -732,7 +732,7 @@ class DeviceMac:
         self._at_local(expected - half - self.radio.phy.wake_s, self.radio.listen)
         self._at_local(expected + layout.sync_s + half + self.config.detect_jitter_s, self._missed_sync)
 
-    def _send_slot(self, packet: P.Packet) -> None:
+    def _send_slot(self, packet: P.Packet | bytes) -> None:
         self.radio.transmit(packet, then="sleep")
         self.stats.sent += 1
 

@@ -99,6 +99,7 @@ __all__ = [
     "decode_smallest_three",
     "encode",
     "encode_frame",
+    "encode_orientation",
     "encode_smallest_three",
     "encoded_size",
     "framed_size",
@@ -961,6 +962,17 @@ def encode(packet: Packet) -> bytes:
     return data + crc16(data).to_bytes(2, "big")
 
 
+def encode_orientation(src: int, q_int16: ArrayLike, sample_time_us: int, compact: bool = True) -> bytes:
+    """``encode(Packet(Orientation(q_int16, sample_time_us, compact), src=src))``, the same bytes built directly
+    (a device sends one every frame: no packet objects)."""
+    q = q_int16.tolist() if isinstance(q_int16, np.ndarray) else [int(c) for c in q_int16]
+    if not compact or len(q) != 4 or not 0 <= src <= 255:  # the general path, its checks and messages
+        return encode(Packet(Orientation(tuple(q), sample_time_us, compact), src=src))
+    body = (pack_smallest_three(q) | (sample_time_us & ((1 << _COMPACT_TIME_BITS) - 1)) << 48).to_bytes(9, "little")
+    data = bytes((_F_SRC, Orientation.COMPACT_TYPE, src)) + body
+    return data + crc16(data).to_bytes(2, "big")
+
+
 def _crc_ok(data: bytes) -> bool:
     return 4 <= len(data) <= MAX_PACKET_SIZE and crc16(data[:-2]) == int.from_bytes(data[-2:], "big")
 
@@ -976,6 +988,11 @@ def decode(data: bytes) -> Packet:
     flags, type_byte = data[0], data[1]
     if flags & _F_RESERVED:
         raise ProtocolError(f"reserved flag bits set in 0x{flags:02x}")
+    if n == 14 and flags == _F_SRC and type_byte == Orientation.COMPACT_TYPE:  # a device's sample: as below, directly
+        packed = int.from_bytes(data[3:9], "little")
+        _check(packed >> 47 == 0, "compact Orientation spare bit set")
+        return Packet(Orientation(unpack_smallest_three(packed), int.from_bytes(data[9:12], "little"), True),
+                      src=data[2])
     cls = _PAYLOAD_TYPES.get(type_byte)
     if cls is None:
         raise ProtocolError(f"unknown packet type 0x{type_byte:02x}")

@@ -13,6 +13,7 @@ end, the loss model spares it and no overlapping transmission is within ``captur
 
 from __future__ import annotations
 
+import functools
 import heapq
 import itertools
 import time
@@ -90,11 +91,12 @@ class PhyConfig:
     idle_to_active_s: float = 75.2e-6
     xosc_start_s: float = 150e-6
 
-    @property
+    # (cached: the MAC asks for these several times per packet; the fields are frozen)
+    @functools.cached_property
     def byte_s(self) -> float:
         return 8.0 / self.bitrate_bps
 
-    @property
+    @functools.cached_property
     def wake_s(self) -> float:
         """SLEEP → RX or TX: crystal start plus the IDLE → active transition."""
         return self.xosc_start_s + self.idle_to_active_s
@@ -282,7 +284,8 @@ class Radio:
         self._since_s = now
 
     def _settle_s(self) -> float:
-        return {"sleep": self.phy.wake_s, "tx": self.phy.tx_to_rx_s, "rx": 0.0}[self.state]
+        state = self.state
+        return 0.0 if state == "rx" else self.phy.wake_s if state == "sleep" else self.phy.tx_to_rx_s
 
     def listen(self) -> None:
         """Enter RX; able to receive after the transition from the current state."""
@@ -308,12 +311,12 @@ class Radio:
     def busy(self) -> bool:
         return self.state == "tx"
 
-    def transmit(self, packet: Packet, then: str = "rx") -> tuple[float, float]:
-        """Send ``packet`` now; the preamble starts after the RX→TX or wake transition. Returns (start, end) in
-        global seconds. Afterwards the radio goes to ``then`` ("rx" or "sleep")."""
+    def transmit(self, packet: Packet | bytes, then: str = "rx") -> tuple[float, float]:
+        """Send ``packet`` (or its encoded bytes) now; the preamble starts after the RX→TX or wake transition.
+        Returns (start, end) in global seconds. Afterwards the radio goes to ``then`` ("rx" or "sleep")."""
         if self.state == "tx":
             raise RuntimeError(f"radio {self.address} is already transmitting")
-        wire = encode(packet)
+        wire = packet if type(packet) is bytes else encode(packet)
         start = self.sim.now + (self.phy.rx_to_tx_s if self.state == "rx" else self.phy.wake_s)
         end = start + self.phy.airtime_s(len(wire))
         self._account()
