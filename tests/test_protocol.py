@@ -127,6 +127,22 @@ def test_a_devices_sample_encoded_and_decoded_directly_equals_the_general_codec(
         P.decode(bytes(spare))
 
 
+def test_frame_samples_framed_directly_equal_the_general_codec():
+    rng = np.random.default_rng(11)
+    for n in (0, 1, 15, 40):
+        addresses = sorted(rng.choice(np.arange(1, 255), size=n, replace=False).tolist())
+        q = quat.encode_int16(rng.normal(size=(n, 4)))
+        entries = [(a, int(t), tuple(row.tolist())) for a, t, row in zip(addresses, rng.integers(0, 2**32, n), q,
+                                                                           strict=True)]
+        missing = tuple(rng.choice(np.arange(1, 255), size=int(rng.integers(0, 5)), replace=False).tolist())
+        frame, t_us = int(rng.integers(0, 2**33)), int(rng.integers(0, 2**33))
+        general = P.encode_frame(P.Packet(P.FrameSamples(frame, t_us, tuple(P.FrameEntry(*e) for e in entries),
+                                                         missing)))
+        assert P.encode_frame_samples(frame, t_us, entries, missing) == general
+    with pytest.raises(ProtocolError):
+        P.encode_frame_samples(1, 2, [(300, 5, (32767, 0, 0, 0))])
+
+
 def test_unwrap_picks_the_nearest_value():
     assert P.unwrap(3, 16, 65530) == 65539
     assert P.unwrap(65530, 16, 3) == -6

@@ -573,10 +573,14 @@ class Basestation:
         del self._out[:n]
 
     def _send(self, payload: P.Payload, seq: int | None, src: int | None = None, time_us: int | None = None) -> None:
-        data = P.encode_frame(P.Packet(payload, src=src, seq=seq, time_us=time_us))
-        if self._noise and isinstance(payload, P.FrameSamples):
+        self._send_framed(P.encode_frame(P.Packet(payload, src=src, seq=seq, time_us=time_us)),
+                          payload.frame if isinstance(payload, P.FrameSamples) else None)
+
+    def _send_framed(self, data: bytes, frame: int | None) -> None:
+        """Queue a framed packet; ``frame``: its number when it is a FrameSamples (line noise may hit it)."""
+        if self._noise and frame is not None:
             data, self._noise = data[: len(data) // 2] + self._noise + data[len(data) // 2 :], b""
-            self.noised_frames.append(payload.frame)
+            self.noised_frames.append(frame)
         self._write(data)
 
     def _nack(self, packet: P.Packet, reason: str) -> None:
@@ -731,10 +735,9 @@ class Basestation:
         if isinstance(event, FrameReport):
             if event.stop or self._capture_t0 is None:
                 return  # frames carrying the stop flag hold no data
-            entries = tuple(P.FrameEntry(a, s.sample_time_us & 0xFFFFFFFF, s.q_int16)
-                            for a, s in sorted(event.samples.items()))
+            entries = [(a, s.sample_time_us & 0xFFFFFFFF, s.q_int16) for a, s in sorted(event.samples.items())]
             t_us = self.clock_start_us + round((event.frame_time_s - self._capture_t0) * 1e6)
-            self._send(P.FrameSamples(event.frame, t_us, entries, event.missing), None)
+            self._send_framed(P.encode_frame_samples(event.frame, t_us, entries, event.missing), event.frame)
             self.stats["frames_sent"] += 1
             return
         packet, payload = event.packet, event.packet.payload

@@ -99,6 +99,7 @@ __all__ = [
     "decode_smallest_three",
     "encode",
     "encode_frame",
+    "encode_frame_samples",
     "encode_orientation",
     "encode_smallest_three",
     "encoded_size",
@@ -1021,6 +1022,24 @@ def encoded_size(packet: Packet) -> int:
 def encode_frame(packet: Packet) -> bytes:
     """The packet as sent on the serial line: ``0x00 + COBS(encode(packet)) + 0x00``."""
     return b"\x00" + cobs.encode(encode(packet)) + b"\x00"
+
+
+def encode_frame_samples(frame: int, frame_time_us: int, entries: Sequence[tuple[int, int, Sequence[int]]],
+                         missing: Sequence[int] = ()) -> bytes:
+    """``encode_frame(Packet(FrameSamples(frame, frame_time_us, (FrameEntry(*e) for e in entries), missing)))``,
+    the same bytes built directly (the basestation sends one every TDMA frame: no entry objects)."""
+    if len(entries) > 255 or len(missing) > 255:  # the general path and its message
+        return encode_frame(Packet(FrameSamples(frame, frame_time_us, tuple(FrameEntry(*e) for e in entries),
+                                                tuple(missing))))
+    values: list[int] = [wrap32(frame), wrap32(frame_time_us), len(entries)]
+    for address, sample_time_us, q_int16 in entries:
+        values += (address, wrap32(sample_time_us), *map(int, q_int16))
+    values.append(len(missing))
+    values += map(int, missing)
+    data = _pack_struct(f"<BBIIB{'BI4h' * len(entries)}B{len(missing)}B", 0, FrameSamples.TYPE, *values)
+    if len(data) + _CRC_BYTES > MAX_PACKET_SIZE:
+        raise ProtocolError(f"packet of {len(data) + 2} bytes exceeds {MAX_PACKET_SIZE}")
+    return b"\x00" + cobs.encode(data + crc16(data).to_bytes(2, "big")) + b"\x00"
 
 
 def framed_size(packet: Packet) -> int:
