@@ -12,6 +12,7 @@ paper's servo platform (:func:`servo_pitch_track`), a turn about a fixed axis (:
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -53,6 +54,10 @@ class EarthField:
 
     def vector_ned(self) -> Array:
         """The field (3,) in NED, µT."""
+        return self._vector_ned.copy()
+
+    @functools.cached_property
+    def _vector_ned(self) -> Array:  # (every motion evaluation asks; the fields are frozen)
         dip, dec = np.radians(self.dip_deg), np.radians(self.declination_deg)
         return self.total_ut * np.array([np.cos(dip) * np.cos(dec), np.cos(dip) * np.sin(dec), np.sin(dip)])
 
@@ -190,7 +195,7 @@ class MotionTrack:
             pos, acc = self._pos.evaluate(tc, (0, 2))
             acc_world = np.where(inside, acc, 0.0)
         world_to_sensor = quat.conjugate(q)
-        mag_world = np.broadcast_to(self.earth.vector_ned(), (n, 3)).copy()
+        mag_world = np.broadcast_to(self.earth._vector_ned, (n, 3)).copy()
         for d in self.disturbances:
             mag_world = mag_world + d.field_ut(t, pos)
         # both vectors into the sensor frame in one go (the same arithmetic per vector)

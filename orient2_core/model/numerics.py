@@ -188,16 +188,26 @@ def _pieces(breaks: Array, t: Array) -> Array:
 def _ppoly_eval(breaks: Array, coeffs: Array, t: Array, order: int, i: Array | None = None) -> Array:
     """Evaluate the piecewise cubic ``coeffs`` (4, n − 1, ...) (highest power first, in t − breaks[i]) or its
     ``order``-th derivative at ``t``; outside the breaks the end pieces extend. ``i``: the pieces, if known."""
+    return _ppoly_orders(breaks, coeffs, t, (order,), i)[0]
+
+
+def _ppoly_orders(breaks: Array, coeffs: Array, t: Array, orders: tuple[int, ...],
+                  i: Array | None = None) -> tuple[Array, ...]:
+    """:func:`_ppoly_eval` for each of ``orders``, the pieces and their coefficients looked up once."""
     i = _pieces(breaks, t) if i is None else i
     h = (t - breaks[i]).reshape((-1,) + (1,) * (coeffs.ndim - 2))
     c3, c2, c1, c0 = coeffs[:, i]
-    if order == 0:
-        return ((c3 * h + c2) * h + c1) * h + c0
-    if order == 1:
-        return (3.0 * c3 * h + 2.0 * c2) * h + c1
-    if order == 2:
-        return 6.0 * c3 * h + 2.0 * c2
-    raise ValueError(f"derivative order must be 0, 1 or 2, got {order}")
+    out = []
+    for order in orders:
+        if order == 0:
+            out.append(((c3 * h + c2) * h + c1) * h + c0)
+        elif order == 1:
+            out.append((3.0 * c3 * h + 2.0 * c2) * h + c1)
+        elif order == 2:
+            out.append(6.0 * c3 * h + 2.0 * c2)
+        else:
+            raise ValueError(f"derivative order must be 0, 1 or 2, got {order}")
+    return tuple(out)
 
 
 def _hermite_coeffs(dx: Array, y: Array, slopes: Array) -> Array:
@@ -256,8 +266,7 @@ class CubicSpline:
     def evaluate(self, t: ArrayLike, orders: tuple[int, ...]) -> tuple[Array, ...]:
         """``self(t, order)`` for each of ``orders``, the pieces looked up once."""
         t = np.asarray(t, dtype=np.float64).reshape(-1)
-        i = _pieces(self.x, t)
-        return tuple(_ppoly_eval(self.x, self.coeffs, t, order, i) for order in orders)
+        return _ppoly_orders(self.x, self.coeffs, t, orders)
 
 
 def _skew(v: Array) -> Array:
@@ -367,11 +376,11 @@ class RotationSpline:
         rotation vector: ``(self(t, 0), self(t, 1))``."""
         t = np.asarray(t, dtype=np.float64).reshape(-1)
         i = _pieces(self.times_s, t)
-        rv = _ppoly_eval(self.times_s, self.coeffs, t, 0, i)
+        rv, *rv_dot = _ppoly_orders(self.times_s, self.coeffs, t, (0, 1) if rate else (0,), i)
         q = quat.multiply(self.q[i], quat.from_rotvec(rv))
         if not rate:
             return q, None
-        return q, np.einsum("ijk,ik->ij", _rotvec_dot_to_rate(rv), _ppoly_eval(self.times_s, self.coeffs, t, 1, i))
+        return q, np.einsum("ijk,ik->ij", _rotvec_dot_to_rate(rv), rv_dot[0])
 
 
 # --- Butterworth low-pass: causal and zero-phase --------------------------------------------------------------------
