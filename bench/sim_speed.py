@@ -12,7 +12,7 @@ emulator loop, no host), best of 3, CPU seconds.
 ``--baseline TREE`` runs the same measurement in another checkout (e.g. ``git archive main`` unpacked; its own
 code on ``PYTHONPATH``) alternately with this one, ``--rounds`` times, and prints the ratios (baseline / this).
 
-    .venv/bin/python bench/sim_speed.py [--clips DIR] [--baseline TREE] [--rounds 2] [--json]
+    .venv/bin/python bench/sim_speed.py [--clips DIR] [--baseline TREE] [--rounds 2] [--link-seconds 10] [--json]
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ def _cpu(who: int) -> float:
     return r.ru_utime + r.ru_stime
 
 
-def measure(clips_dir: Path | None) -> dict:
+def measure(clips_dir: Path | None, link_seconds: float = 10.0) -> dict:
     """Time every clip (this process's code): per clip and total."""
     import e2e_fidelity as e2e
 
@@ -66,7 +66,7 @@ def measure(clips_dir: Path | None) -> dict:
                          "child_cpu_s": _cpu(resource.RUSAGE_CHILDREN) - child0,
                          "parent_cpu_s": _cpu(resource.RUSAGE_SELF) - parent0})
     total = {k: sum(r[k] for r in rows) for k in rows[0] if k != "clip"}
-    total["link_alone_cpu_s"] = link_alone()
+    total["link_alone_cpu_s"] = link_alone(link_seconds)
     return {"clips": rows, "total": {"clip": "all clips", **total}, "load": os.getloadavg()}
 
 
@@ -104,11 +104,11 @@ def _line(r: dict) -> str:
             f"host CPU {r['parent_cpu_s']:5.2f} s")
 
 
-def _in_tree(tree: Path, clips_dir: Path | None) -> dict:
+def _in_tree(tree: Path, clips_dir: Path | None, link_seconds: float) -> dict:
     """This script's measurement run with ``tree``'s code (this file, ``tree``'s modules)."""
     env = {**os.environ, "PYTHONPATH": str(tree)}
-    cmd = [sys.executable, str(HERE), "--json", "--code", str(tree)] + ([] if clips_dir is None else
-                                                                        ["--clips", str(clips_dir)])
+    cmd = [sys.executable, str(HERE), "--json", "--code", str(tree), "--link-seconds", str(link_seconds)]
+    cmd += [] if clips_dir is None else ["--clips", str(clips_dir.resolve())]
     out = subprocess.run(cmd, env=env, cwd=tree, check=True, capture_output=True, text=True).stdout
     return json.loads(out.splitlines()[-1])
 
@@ -119,6 +119,8 @@ def main(argv: list[str] | None = None) -> int:
                     "the generated locomotion clips, as e2e_fidelity)")
     ap.add_argument("--baseline", type=Path, default=None, help="another checkout to compare with, run alternately")
     ap.add_argument("--rounds", type=int, default=2, help="alternating rounds with --baseline (default 2)")
+    ap.add_argument("--link-seconds", type=float, default=10.0, help="simulated seconds of the link-alone capture "
+                    "(default 10)")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--code", type=Path, default=None, help=argparse.SUPPRESS)  # the tree whose modules to import
     args = ap.parse_args(argv)
@@ -126,7 +128,7 @@ def main(argv: list[str] | None = None) -> int:
         sys.path.insert(0, str(args.code))
         sys.path.insert(1, str(args.code / "bench"))
     if args.baseline is None:
-        result = measure(args.clips)
+        result = measure(args.clips, args.link_seconds)
         if args.json:
             print(json.dumps(result))
             return 0
@@ -135,15 +137,16 @@ def main(argv: list[str] | None = None) -> int:
         total = result["total"]
         print(_line(total))
         x = total["simulated_s"] / total["wall_s"]
-        print(f"link alone (TdmaNetwork, 10 s capture of gen_walk, best of 3): {total['link_alone_cpu_s']:.3f} CPU s")
+        print(f"link alone (TdmaNetwork, {args.link_seconds:g} s capture of gen_walk, best of 3): "
+              f"{total['link_alone_cpu_s']:.3f} CPU s")
         print(f"simulation over all clips: {x:.1f}x real time (goal ≥ {GOAL_X:g}x: "
               f"{'met' if x >= GOAL_X else 'NOT met'}), load {result['load'][0]:.2f}")
         return 0
     here = HERE.parents[1]
     runs: dict[str, list[dict]] = {"baseline": [], "this": []}
     for _ in range(args.rounds):
-        runs["baseline"].append(_in_tree(args.baseline.resolve(), args.clips)["total"])
-        runs["this"].append(_in_tree(here, args.clips)["total"])
+        runs["baseline"].append(_in_tree(args.baseline.resolve(), args.clips, args.link_seconds)["total"])
+        runs["this"].append(_in_tree(here, args.clips, args.link_seconds)["total"])
     if args.json:
         print(json.dumps(runs))
         return 0

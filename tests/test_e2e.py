@@ -25,6 +25,7 @@ sys.path.insert(0, str(REPO / "bench"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import e2e_fidelity  # noqa: E402
+import sim_speed  # noqa: E402
 from humanoids import BIPED, MIXAMO, humanoid  # noqa: E402
 
 
@@ -143,3 +144,23 @@ def test_subject_devices_sit_mid_segment_so_the_body_accelerates_them():
     q_seg = quat.multiply(frames.NED_FROM_YUP, world[0, fore])
     mount = quat.multiply(quat.conjugate(q_seg), dev.motion.evaluate(np.zeros(1)).q[0])
     assert np.degrees(quat.angle_between(mount, quat.identity())) > 5.0
+
+
+def test_the_speed_bench_splits_a_takes_time_by_process(tmp_path, capsys):
+    folder = tmp_path / "clips"
+    folder.mkdir()
+    piece = read_bvh(CLIP).select_frames(slice(0, 150))
+    write_bvh(piece, folder / "piece.bvh")
+    assert sim_speed.main(["--clips", str(folder), "--json", "--link-seconds", "1"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    (row,) = report["clips"]
+    total = report["total"]
+    assert row["clip"] == "piece" and total["clip"] == "all clips"
+    # the take as e2e_fidelity simulates it: the 2.6 s lead and stance hold, then the 150 frames
+    assert row["simulated_s"] == pytest.approx(round(2.6 * piece.rate_hz) / piece.rate_hz + piece.duration_s)
+    assert all(total[k] == pytest.approx(row[k]) for k in row if k != "clip")
+    assert 0 < row["setup_s"] < row["wall_s"] and 0 < row["link_s"] < row["wall_s"]
+    assert 0 < row["child_cpu_s"] <= 1.05 * row["wall_s"] + 0.05  # the emulator's process ran inside the take
+    assert row["parent_cpu_s"] > 0 and total["link_alone_cpu_s"] > 0
+    with pytest.raises(SystemExit, match=r"no \.bvh clips"):
+        sim_speed.main(["--clips", str(tmp_path / "none"), "--json"])
