@@ -21,6 +21,7 @@ from numpy.typing import ArrayLike, NDArray
 from orient2_core.model import quat
 
 __all__ = [
+    "BlockTridiagonal",
     "CubicSpline",
     "LeastSquaresResult",
     "RotationSpline",
@@ -43,44 +44,66 @@ def solve_block_tridiagonal(lower: Array, diag: Array, upper: Array, rhs: Array)
 
     ``diag`` (m, k, k), ``lower`` and ``upper`` (m − 1, k, k), ``rhs`` (m, k, r). Block cyclic reduction: log₂ m
     vectorised levels (no loop over the m blocks), stable for the block diagonally dominant systems of splines.
+    To solve one matrix for several right-hand sides in turn, keep its :class:`BlockTridiagonal`.
     """
-    m = diag.shape[0]
-    if m == 1:
-        return np.linalg.solve(diag[0], rhs[0])[None]
-    k = diag.shape[1]
-    zero = np.zeros((1, k, k))
-    a = np.concatenate([zero, lower])  # a[i] multiplies x[i-1]
-    c = np.concatenate([upper, zero])  # c[i] multiplies x[i+1]
-    d, b = diag, rhs
-    even, odd = slice(0, None, 2), slice(1, None, 2)
-    d_odd_inv = np.linalg.inv(d[odd])
-    # equation i (even) minus α_i × equation i−1 and β_i × equation i+1 (both odd) leaves only even unknowns
-    alpha = np.zeros_like(d[even])
-    beta = np.zeros_like(d[even])
-    n_even = alpha.shape[0]
-    alpha[1:] = -a[even][1:] @ d_odd_inv[: n_even - 1]
-    n_beta = min(n_even, d_odd_inv.shape[0])
-    beta[:n_beta] = -c[even][:n_beta] @ d_odd_inv[:n_beta]
-    a_odd, c_odd, b_odd = a[odd], c[odd], b[odd]
-    d2 = d[even].copy()
-    b2 = b[even].copy()
-    a2 = np.zeros_like(d2)
-    c2 = np.zeros_like(d2)
-    d2[1:] += alpha[1:] @ c_odd[: n_even - 1]
-    b2[1:] += alpha[1:] @ b_odd[: n_even - 1]
-    a2[1:] = alpha[1:] @ a_odd[: n_even - 1]
-    d2[:n_beta] += beta[:n_beta] @ a_odd[:n_beta]
-    b2[:n_beta] += beta[:n_beta] @ b_odd[:n_beta]
-    c2[:n_beta] = beta[:n_beta] @ c_odd[:n_beta]
-    x_even = solve_block_tridiagonal(a2[1:], d2, c2[:-1], b2)
-    x = np.empty_like(rhs)
-    x[even] = x_even
-    n_odd = d_odd_inv.shape[0]
-    right = np.zeros_like(b_odd)
-    has_right = min(n_odd, n_even - 1)
-    right[:has_right] = c_odd[:has_right] @ x_even[1:has_right + 1]
-    x[odd] = d_odd_inv @ (b_odd - a_odd @ x_even[:n_odd] - right)
-    return x
+    return BlockTridiagonal(lower, diag, upper).solve(rhs)
+
+
+class BlockTridiagonal:
+    """A block tridiagonal matrix (as :func:`solve_block_tridiagonal`) reduced once: every level's inverted odd
+    blocks and elimination factors are kept, so :meth:`solve` only carries a right-hand side through them (the same
+    arithmetic, in the same order, as the one-off solve)."""
+
+    def __init__(self, lower: Array, diag: Array, upper: Array) -> None:
+        m = diag.shape[0]
+        self._diag = diag
+        if m == 1:
+            return
+        k = diag.shape[1]
+        zero = np.zeros((1, k, k))
+        a = np.concatenate([zero, lower])  # a[i] multiplies x[i-1]
+        c = np.concatenate([upper, zero])  # c[i] multiplies x[i+1]
+        d = diag
+        even, odd = slice(0, None, 2), slice(1, None, 2)
+        self._d_odd_inv = d_odd_inv = np.linalg.inv(d[odd])
+        # equation i (even) minus α_i × equation i−1 and β_i × equation i+1 (both odd) leaves only even unknowns
+        alpha = np.zeros_like(d[even])
+        beta = np.zeros_like(d[even])
+        self._n_even = n_even = alpha.shape[0]
+        alpha[1:] = -a[even][1:] @ d_odd_inv[: n_even - 1]
+        self._n_beta = n_beta = min(n_even, d_odd_inv.shape[0])
+        beta[:n_beta] = -c[even][:n_beta] @ d_odd_inv[:n_beta]
+        self._alpha, self._beta = alpha, beta
+        self._a_odd, self._c_odd = a_odd, c_odd = a[odd], c[odd]
+        d2 = d[even].copy()
+        a2 = np.zeros_like(d2)
+        c2 = np.zeros_like(d2)
+        d2[1:] += alpha[1:] @ c_odd[: n_even - 1]
+        a2[1:] = alpha[1:] @ a_odd[: n_even - 1]
+        d2[:n_beta] += beta[:n_beta] @ a_odd[:n_beta]
+        c2[:n_beta] = beta[:n_beta] @ c_odd[:n_beta]
+        self._even = BlockTridiagonal(a2[1:], d2, c2[:-1])
+
+    def solve(self, rhs: Array) -> Array:
+        """``x`` (m, k, r) for ``rhs`` (m, k, r)."""
+        if self._diag.shape[0] == 1:
+            return np.linalg.solve(self._diag[0], rhs[0])[None]
+        even, odd = slice(0, None, 2), slice(1, None, 2)
+        n_even, n_beta = self._n_even, self._n_beta
+        b_odd = rhs[odd]
+        b2 = rhs[even].copy()
+        b2[1:] += self._alpha[1:] @ b_odd[: n_even - 1]
+        b2[:n_beta] += self._beta[:n_beta] @ b_odd[:n_beta]
+        x_even = self._even.solve(b2)
+        x = np.empty_like(rhs)
+        x[even] = x_even
+        a_odd, c_odd = self._a_odd, self._c_odd
+        n_odd = self._d_odd_inv.shape[0]
+        right = np.zeros_like(b_odd)
+        has_right = min(n_odd, n_even - 1)
+        right[:has_right] = c_odd[:has_right] @ x_even[1:has_right + 1]
+        x[odd] = self._d_odd_inv @ (b_odd - a_odd @ x_even[:n_odd] - right)
+        return x
 
 
 def sqrtm_spd(a: ArrayLike) -> Array:
@@ -165,16 +188,26 @@ def _pieces(breaks: Array, t: Array) -> Array:
 def _ppoly_eval(breaks: Array, coeffs: Array, t: Array, order: int, i: Array | None = None) -> Array:
     """Evaluate the piecewise cubic ``coeffs`` (4, n − 1, ...) (highest power first, in t − breaks[i]) or its
     ``order``-th derivative at ``t``; outside the breaks the end pieces extend. ``i``: the pieces, if known."""
+    return _ppoly_orders(breaks, coeffs, t, (order,), i)[0]
+
+
+def _ppoly_orders(breaks: Array, coeffs: Array, t: Array, orders: tuple[int, ...],
+                  i: Array | None = None) -> tuple[Array, ...]:
+    """:func:`_ppoly_eval` for each of ``orders``, the pieces and their coefficients looked up once."""
     i = _pieces(breaks, t) if i is None else i
     h = (t - breaks[i]).reshape((-1,) + (1,) * (coeffs.ndim - 2))
-    c3, c2, c1, c0 = (coeffs[k][i] for k in range(4))
-    if order == 0:
-        return ((c3 * h + c2) * h + c1) * h + c0
-    if order == 1:
-        return (3.0 * c3 * h + 2.0 * c2) * h + c1
-    if order == 2:
-        return 6.0 * c3 * h + 2.0 * c2
-    raise ValueError(f"derivative order must be 0, 1 or 2, got {order}")
+    c3, c2, c1, c0 = coeffs[:, i]
+    out = []
+    for order in orders:
+        if order == 0:
+            out.append(((c3 * h + c2) * h + c1) * h + c0)
+        elif order == 1:
+            out.append((3.0 * c3 * h + 2.0 * c2) * h + c1)
+        elif order == 2:
+            out.append(6.0 * c3 * h + 2.0 * c2)
+        else:
+            raise ValueError(f"derivative order must be 0, 1 or 2, got {order}")
+    return tuple(out)
 
 
 def _hermite_coeffs(dx: Array, y: Array, slopes: Array) -> Array:
@@ -233,8 +266,7 @@ class CubicSpline:
     def evaluate(self, t: ArrayLike, orders: tuple[int, ...]) -> tuple[Array, ...]:
         """``self(t, order)`` for each of ``orders``, the pieces looked up once."""
         t = np.asarray(t, dtype=np.float64).reshape(-1)
-        i = _pieces(self.x, t)
-        return tuple(_ppoly_eval(self.x, self.coeffs, t, order, i) for order in orders)
+        return _ppoly_orders(self.x, self.coeffs, t, orders)
 
 
 def _skew(v: Array) -> Array:
@@ -270,9 +302,9 @@ def _acceleration_nonlinear_term(rv: Array, rv_dot: Array) -> Array:
     """The part of the angular acceleration that the rotation vector's first derivative alone contributes."""
     n = np.linalg.norm(rv, axis=1)
     dp = np.sum(rv * rv_dot, axis=1)[:, None]
-    cp = np.cross(rv, rv_dot)
-    ccp = np.cross(rv, cp)
-    dccp = np.cross(rv_dot, cp)
+    cp = quat.cross(rv, rv_dot)
+    ccp = quat.cross(rv, cp)
+    dccp = quat.cross(rv_dot, cp)
     big = n > 1e-4
     nb = np.where(big, n, 1.0)
     k1 = np.where(big, (-nb * np.sin(nb) - 2.0 * (np.cos(nb) - 1.0)) / nb**4, 1.0 / 12.0 - n**2 / 180.0)
@@ -322,10 +354,11 @@ class RotationSpline:
         b0[0] -= 2.0 / dt[0] * a_inv[0] @ first
         b0[-1] -= 2.0 / dt[-1] * a[-1] @ rates[-1]
         rates = rates.copy()
+        system = BlockTridiagonal(lower, diag, upper)  # the same matrix every iteration: reduced once
         for _ in range(self.MAX_ITERATIONS):
             rotvecs_dot = np.einsum("ijk,ik->ij", a, rates)
             b = b0 - _acceleration_nonlinear_term(rotvecs[:-1], rotvecs_dot[:-1])
-            new = solve_block_tridiagonal(lower, diag, upper, b[:, :, None])[:, :, 0]
+            new = system.solve(b[:, :, None])[:, :, 0]
             delta = np.abs(new - rates[:-1])
             rates[:-1] = new
             if np.all(delta < self.TOL * (1.0 + np.abs(new))):
@@ -343,11 +376,11 @@ class RotationSpline:
         rotation vector: ``(self(t, 0), self(t, 1))``."""
         t = np.asarray(t, dtype=np.float64).reshape(-1)
         i = _pieces(self.times_s, t)
-        rv = _ppoly_eval(self.times_s, self.coeffs, t, 0, i)
+        rv, *rv_dot = _ppoly_orders(self.times_s, self.coeffs, t, (0, 1) if rate else (0,), i)
         q = quat.multiply(self.q[i], quat.from_rotvec(rv))
         if not rate:
             return q, None
-        return q, np.einsum("ijk,ik->ij", _rotvec_dot_to_rate(rv), _ppoly_eval(self.times_s, self.coeffs, t, 1, i))
+        return q, np.einsum("ijk,ik->ij", _rotvec_dot_to_rate(rv), rv_dot[0])
 
 
 # --- Butterworth low-pass: causal and zero-phase --------------------------------------------------------------------
