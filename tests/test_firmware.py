@@ -243,3 +243,18 @@ def test_chunk_sizes_and_rollbacks_on_a_drifting_frame_grid_do_not_change_a_samp
             np.testing.assert_array_equal(x[1], y[1])
     for k in ("t_s", "gyro", "accel", "mag"):
         np.testing.assert_array_equal(getattr(ra, k), getattr(rb, k))
+
+
+def test_a_fast_clock_re_phases_without_a_second_sample_right_after_the_first() -> None:
+    # the device's clock runs 40 ppm fast against the 64 Hz frame grid, so its ticks drift early and pass the 20 µs
+    # tolerance about every 0.5 s. The nearest tick, just before the frame, is kept as the frame's sample and the
+    # grid moves by one longer period. A tick inserted on the frame instead would come 20 µs after the last, and the
+    # filter, at its fixed period, would integrate it as 3.9 ms of rotation (a degree at a dance's wrist speeds)
+    d = _calibrated(8, servo_pitch_track(4.5))
+    d.capture_raw(True)
+    frames = np.arange(1, 280) / 64.0 * (1.0 + 40e-6)
+    taken = [d.sample_at(t, 20e-6) for t in frames]
+    spacing = np.diff(d.raw_samples().t_s)
+    assert spacing.min() > 0.999 / 256.0 and np.sum(spacing > 1.001 / 256.0) >= 5  # re-phased, each a long period
+    late = [t - s[0] for t, s in zip(frames, taken, strict=True) if s is not None]  # device clock = true time here
+    assert 0.0 <= max(late) <= 40e-6  # each frame's sample at most twice the tolerance before it, never after

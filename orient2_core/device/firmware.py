@@ -347,13 +347,36 @@ class Device(SupplyMixin):
         rate = float(self._image.config.sample_rate_hz)
         local = float(self.clock.local(t_s))
         k = round((local - self._phase_local) * rate)
-        if k < self._counter - 1 or abs(self._phase_local + k / rate - local) > tolerance_s:
+        early = local - (self._phase_local + k / rate)  # how far the nearest tick lies before t_s
+        if k < self._counter - 1 or abs(early) > tolerance_s:
+            if k >= self._counter - 1 and 0.0 < early <= 2.0 * tolerance_s:  # drifted just past: _keep_as_tick
+                if k >= self._counter:
+                    self._run_ticks(k + 1)
+                if self._last_sample is not None:
+                    return self._keep_as_tick(t_s)
             self.align_to(t_s)
             k = 0
         if k >= self._counter:
             self._run_ticks(k + 1)
             self.now_s = max(self.now_s, float(self.clock.global_time(self._phase_local + k / rate)))
         return self._last_sample
+
+    def _keep_as_tick(self, t_s: float) -> tuple[float, NDArray[np.int16]]:
+        """Re-phase onto ``t_s`` when the nearest tick, just taken, lies a little before it: this device's clock
+        runs fast and has drifted just past the tolerance. That tick is the frame's sample and the grid's new tick 0,
+        and the next tick comes one period after ``t_s``. Putting a tick on ``t_s`` instead would take a second sample
+        microseconds after it, which the filter, at its fixed sample period, integrates as a whole period of rotation:
+        at every such re-phase a fast-turning segment lost about a degree."""
+        kept = self._last_sample
+        assert kept is not None
+        self._set_phase(t_s)
+        self._counter, self._last_sample = 1, kept
+        self.now_s = max(self.now_s, t_s)
+        if not self._outputs or self._outputs[-1][0] != kept[0]:  # tick 0 of the output grid, as align_to emits it
+            if len(self._outputs) == self._outputs.maxlen:
+                self._dropped += 1
+            self._outputs.append(kept)
+        return kept
 
     def _set_phase(self, t_s: float) -> None:
         """Sample ticks from now on fall at ``local(t_s) + k / rate``; ``_counter`` is the next ``k``."""
