@@ -337,8 +337,7 @@ class Orientation(Payload):
 
     def pack(self) -> bytes:
         if self.compact:
-            t = self.sample_time_us & ((1 << _COMPACT_TIME_BITS) - 1)
-            return (pack_smallest_three(self.q_int16) | t << 48).to_bytes(9, "little")  # 6 bytes, then 3
+            return _compact_orientation(self.q_int16, self.sample_time_us)
         return _pack_struct("<4hI", *self.q_int16, wrap32(self.sample_time_us))
 
     @classmethod
@@ -874,13 +873,8 @@ class FrameSamples(Payload):
         object.__setattr__(self, "missing", tuple(int(m) for m in self.missing))
 
     def pack(self) -> bytes:
-        _check(len(self.entries) <= 255 and len(self.missing) <= 255, "at most 255 entries and 255 missing")
-        values: list[int] = [wrap32(self.frame), wrap32(self.frame_time_us), len(self.entries)]
-        for e in self.entries:
-            values += (e.address, wrap32(e.sample_time_us), *e.q_int16)
-        values.append(len(self.missing))
-        values += self.missing
-        return _pack_struct(f"<IIB{'BI4h' * len(self.entries)}B{len(self.missing)}B", *values)
+        return _frame_samples_payload(self.frame, self.frame_time_us,
+                                      [(e.address, e.sample_time_us, e.q_int16) for e in self.entries], self.missing)
 
     @classmethod
     def unpack(cls, type_byte: int, body: bytes) -> Payload:
@@ -894,6 +888,24 @@ class FrameSamples(Payload):
         n_missing = body[end]
         _check(len(body) == end + 1 + n_missing, "Frame missing-list length mismatch")
         return cls(frame, t_us, tuple(entries), tuple(body[end + 1 :]))
+
+
+def _compact_orientation(q_int16: Sequence[int], sample_time_us: int) -> bytes:
+    """The compact Orientation payload: the smallest-three quaternion (6 bytes), then the time modulo 2**24."""
+    t = sample_time_us & ((1 << _COMPACT_TIME_BITS) - 1)
+    return (pack_smallest_three(q_int16) | t << 48).to_bytes(9, "little")
+
+
+def _frame_samples_payload(frame: int, frame_time_us: int, entries: Sequence[tuple[int, int, Sequence[int]]],
+                           missing: Sequence[int]) -> bytes:
+    """The FrameSamples payload from (address, sample_time_us, q_int16) entries and the missing addresses."""
+    _check(len(entries) <= 255 and len(missing) <= 255, "at most 255 entries and 255 missing")
+    values: list[int] = [wrap32(frame), wrap32(frame_time_us), len(entries)]
+    for address, sample_time_us, q_int16 in entries:
+        values += (address, wrap32(sample_time_us), *map(int, q_int16))
+    values.append(len(missing))
+    values += map(int, missing)
+    return _pack_struct(f"<IIB{'BI4h' * len(entries)}B{len(missing)}B", *values)
 
 
 _PAYLOAD_TYPES: dict[int, type[Payload]] = {
@@ -969,8 +981,7 @@ def encode_orientation(src: int, q_int16: ArrayLike, sample_time_us: int, compac
     q = q_int16.tolist() if isinstance(q_int16, np.ndarray) else [int(c) for c in q_int16]
     if not compact or len(q) != 4 or not 0 <= src <= 255:  # the general path, its checks and messages
         return encode(Packet(Orientation(tuple(q), sample_time_us, compact), src=src))
-    body = (pack_smallest_three(q) | (sample_time_us & ((1 << _COMPACT_TIME_BITS) - 1)) << 48).to_bytes(9, "little")
-    data = bytes((_F_SRC, Orientation.COMPACT_TYPE, src)) + body
+    data = bytes((_F_SRC, Orientation.COMPACT_TYPE, src)) + _compact_orientation(q, sample_time_us)
     return data + crc16(data).to_bytes(2, "big")
 
 
@@ -989,11 +1000,8 @@ def decode(data: bytes) -> Packet:
     flags, type_byte = data[0], data[1]
     if flags & _F_RESERVED:
         raise ProtocolError(f"reserved flag bits set in 0x{flags:02x}")
-    if n == 14 and flags == _F_SRC and type_byte == Orientation.COMPACT_TYPE:  # a device's sample: as below, directly
-        packed = int.from_bytes(data[3:9], "little")
-        _check(packed >> 47 == 0, "compact Orientation spare bit set")
-        return Packet(Orientation(unpack_smallest_three(packed), int.from_bytes(data[9:12], "little"), True),
-                      src=data[2])
+    if n == 14 and flags == _F_SRC and type_byte == Orientation.COMPACT_TYPE:  # a device's sample: no header walk
+        return Packet(Orientation.unpack(type_byte, data[3:12]), src=data[2])
     cls = _PAYLOAD_TYPES.get(type_byte)
     if cls is None:
         raise ProtocolError(f"unknown packet type 0x{type_byte:02x}")
@@ -1028,15 +1036,7 @@ def encode_frame_samples(frame: int, frame_time_us: int, entries: Sequence[tuple
                          missing: Sequence[int] = ()) -> bytes:
     """``encode_frame(Packet(FrameSamples(frame, frame_time_us, (FrameEntry(*e) for e in entries), missing)))``,
     the same bytes built directly (the basestation sends one every TDMA frame: no entry objects)."""
-    if len(entries) > 255 or len(missing) > 255:  # the general path and its message
-        return encode_frame(Packet(FrameSamples(frame, frame_time_us, tuple(FrameEntry(*e) for e in entries),
-                                                tuple(missing))))
-    values: list[int] = [wrap32(frame), wrap32(frame_time_us), len(entries)]
-    for address, sample_time_us, q_int16 in entries:
-        values += (address, wrap32(sample_time_us), *map(int, q_int16))
-    values.append(len(missing))
-    values += map(int, missing)
-    data = _pack_struct(f"<BBIIB{'BI4h' * len(entries)}B{len(missing)}B", 0, FrameSamples.TYPE, *values)
+    data = bytes((0, FrameSamples.TYPE)) + _frame_samples_payload(frame, frame_time_us, entries, missing)
     if len(data) + _CRC_BYTES > MAX_PACKET_SIZE:
         raise ProtocolError(f"packet of {len(data) + 2} bytes exceeds {MAX_PACKET_SIZE}")
     return b"\x00" + cobs.encode(data + crc16(data).to_bytes(2, "big")) + b"\x00"
