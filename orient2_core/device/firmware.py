@@ -373,9 +373,7 @@ class Device(SupplyMixin):
         self._counter, self._last_sample = 1, kept
         self.now_s = max(self.now_s, t_s)
         if not self._outputs or self._outputs[-1][0] != kept[0]:  # tick 0 of the output grid, as align_to emits it
-            if len(self._outputs) == self._outputs.maxlen:
-                self._dropped += 1
-            self._outputs.append(kept)
+            self._emit(kept)
         return kept
 
     def _set_phase(self, t_s: float) -> None:
@@ -446,12 +444,19 @@ class Device(SupplyMixin):
                                       set_reset=cfg.mag_set_reset)
         q_int16 = np.zeros((n, 4), np.int16)
         valid = since >= GYRO_STARTUP_S
-        if valid.any():
-            cal = self._image.calibration
-            q = self.filter.update(cal.gyro.to_units(g[valid]), cal.accel.to_units(a[valid]),
-                                   cal.mag.to_units(m[valid]))
+        q = self._filter_counts((g, a, m), valid)
+        if q is not None:
             q_int16[valid] = quat.encode_int16(q)
         return (g, a, m), q_int16
+
+    def _filter_counts(self, raw: tuple[Any, Any, Any], valid: NDArray[np.bool_]) -> NDArray[np.float64] | None:
+        """Run the filter over the ``valid`` ticks' raw counts (gyro, accel, mag), calibrated; their estimates, or
+        None when no tick is valid."""
+        if not valid.any():
+            return None
+        cal = self._image.calibration
+        g, a, m = (x[valid] for x in raw)
+        return self.filter.update(cal.gyro.to_units(g), cal.accel.to_units(a), cal.mag.to_units(m))
 
     def _release(self, chunk: _Chunk, lo: int, hi: int) -> None:
         """The device reaches ticks ``lo … hi − 1`` of ``chunk``: outputs become visible (raw samples too, through
@@ -461,12 +466,16 @@ class Device(SupplyMixin):
         self._samples += hi - lo
         last = hi - 1
         self._last_sample = (chunk.times[last], chunk.q_int16[last]) if chunk.valid[last] else None
-        emit, outputs = chunk.emit, self._outputs
+        emit = chunk.emit
         for i in range(lo, hi):
             if emit[i]:
-                if len(outputs) == outputs.maxlen:
-                    self._dropped += 1
-                outputs.append((chunk.times[i], chunk.q_int16[i]))
+                self._emit((chunk.times[i], chunk.q_int16[i]))
+
+    def _emit(self, output: tuple[float, NDArray[np.int16]]) -> None:
+        """Queue an output; a full queue drops its oldest (counted)."""
+        if len(self._outputs) == self._outputs.maxlen:
+            self._dropped += 1
+        self._outputs.append(output)
 
     def _flush_raw(self) -> None:
         """Put the current chunk's reached ticks not yet kept into the raw capture (before the chunk is dropped or
@@ -499,11 +508,7 @@ class Device(SupplyMixin):
         if chunk.lowpassed is None or not self.sensors.resume_within(chunk.lowpassed, n):
             self._sense(chunk, n)
             return
-        valid = chunk.since_power_on_s[:n] >= GYRO_STARTUP_S
-        if valid.any():
-            cal = self._image.calibration
-            g, a, m = (x[:n][valid] for x in chunk.raw)
-            self.filter.update(cal.gyro.to_units(g), cal.accel.to_units(a), cal.mag.to_units(m))
+        self._filter_counts(tuple(x[:n] for x in chunk.raw), chunk.since_power_on_s[:n] >= GYRO_STARTUP_S)
 
     # --- link-layer adapters (mac.TdmaNetwork) -------------------------------------------------------------------
     firmware_version = 0x0100

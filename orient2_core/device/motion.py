@@ -195,7 +195,7 @@ class MotionTrack:
             pos, acc = self._pos.evaluate(tc, (0, 2))
             acc_world = np.where(inside, acc, 0.0)
         world_to_sensor = quat.conjugate(q)
-        mag_world = np.broadcast_to(self.earth._vector_ned, (n, 3)).copy()
+        mag_world = np.broadcast_to(self.earth.vector_ned(), (n, 3)).copy()
         for d in self.disturbances:
             mag_world = mag_world + d.field_ut(t, pos)
         # both vectors into the sensor frame in one go (the same arithmetic per vector)
