@@ -90,13 +90,8 @@ def lean(force_world: np.ndarray, rate_hz: float, tau_s: float) -> tuple[np.ndar
     """The lean (°) and its rotation (world frame, estimate = E ⊗ truth) that the filter's low-pass of the world
     specific force ``force_world`` (NED) leaves: LP(f) read as up."""
     sos = butter_lowpass_sos(2, np.sqrt(2.0) / (2.0 * np.pi * tau_s), rate_hz)
-    lp = sosfilt_from_rest(sos, force_world)
-    u = lp / np.linalg.norm(lp, axis=1, keepdims=True)
-    up = np.array([0.0, 0.0, -1.0])
-    axis = np.cross(u, up)
-    s = np.linalg.norm(axis, axis=1)
-    angle = np.arctan2(s, u @ up)
-    return np.degrees(angle), quat.from_rotvec(axis / np.maximum(s, 1e-12)[:, None] * angle[:, None])
+    tilt = quat.arc(sosfilt_from_rest(sos, force_world), [0.0, 0.0, -1.0])
+    return np.degrees(quat.angle_between(tilt, quat.identity())), tilt
 
 
 def since_railed_s(d: dict) -> np.ndarray:

@@ -126,3 +126,18 @@ def test_cross_is_numpys_cross_to_the_bit_with_broadcasting():
         assert ours.shape == ref.shape
         np.testing.assert_array_equal(ours, ref)
     np.testing.assert_array_equal(quat.cross(np.array([1.0, 0, 0]), np.array([0.0, 1, 0])), [0, 0, 1])
+
+
+def test_arc_takes_each_direction_onto_the_other_by_the_shortest_rotation() -> None:
+    rng = np.random.default_rng(4)
+    a, b = rng.normal(size=(50, 3)), rng.normal(size=(50, 3))
+    q = quat.arc(a, b)
+    ua, ub = a / np.linalg.norm(a, axis=1, keepdims=True), b / np.linalg.norm(b, axis=1, keepdims=True)
+    np.testing.assert_allclose(quat.rotate(q, ua), ub, atol=1e-12)
+    # the shortest: its angle is the angle between the directions, about their common perpendicular
+    np.testing.assert_allclose(quat.angle_between(q, quat.identity()), np.arccos(np.sum(ua * ub, axis=1)), atol=1e-9)
+    np.testing.assert_allclose(np.sum(q[:, 1:] * a, axis=1), 0.0, atol=1e-12)
+    # broadcasting, and identity where there is no direction or no shortest rotation
+    assert quat.arc(a[:, None], b[None, :5]).shape == (50, 5, 4)
+    np.testing.assert_array_equal(quat.arc([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0], [-2.0, 0.0, 0.0]]),
+                                  [quat.identity(), quat.identity()])

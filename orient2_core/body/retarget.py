@@ -709,7 +709,7 @@ class Retarget:
         if self._p_chorded.size:  # point the bones along the actor's chords over the same stretch of the chain
             k = self._p_chorded
             cur = np.einsum("kj,fjc->fkc", self._p_chord_w, pos_s)
-            d[:, k] = quat.multiply(_arc_many(quat.rotate(d[:, k], self._p_chord_ref[None]), cur), d[:, k])
+            d[:, k] = quat.multiply(quat.arc(quat.rotate(d[:, k], self._p_chord_ref[None]), cur), d[:, k])
         jt = len(self.target)
         world = np.empty((n, jt, 4))
         world[:, self._p_driven] = quat.multiply(quat.multiply(self.body_rotation, d), self._p_right[None])
@@ -776,15 +776,6 @@ def _along_weights(u: Array, x: float) -> tuple[int, float]:
     i = int(np.clip(np.searchsorted(u, x, side="right") - 1, 0, len(u) - 2))
     span = u[i + 1] - u[i]
     return i, (0.0 if span <= 0 else float((x - u[i]) / span))
-
-
-def _arc_many(a: Array, b: Array) -> Array:
-    """Shortest rotations (F, 4) taking directions ``a`` to ``b`` (F, 3); identity where either is zero."""
-    a = a / np.maximum(np.linalg.norm(a, axis=-1, keepdims=True), 1e-12)
-    b = b / np.maximum(np.linalg.norm(b, axis=-1, keepdims=True), 1e-12)
-    q = np.concatenate([1.0 + np.sum(a * b, -1, keepdims=True), np.cross(a, b)], axis=-1)
-    n = np.linalg.norm(q, axis=-1, keepdims=True)
-    return np.where(n > 1e-9, q / np.maximum(n, 1e-12), quat.identity(q.shape[:-1]))
 
 
 def _tip_vector(skeleton: Skeleton, pos: Array, j: int, world: Array | None) -> Array | None:

@@ -68,12 +68,8 @@ def acceleration_tilt(root_m: ArrayLike, rate_hz: float, *, gravity_m_s2: float 
     acc[1:-1] = (lp[2:] - 2.0 * lp[1:-1] + lp[:-2]) * rate_hz**2  # central second differences
     acc[0], acc[-1] = acc[1], acc[-2]
     force = acc + gravity_m_s2 * _UP  # the specific force the filter's low-pass holds as "up"
-    u = force / np.linalg.norm(force, axis=1, keepdims=True)
-    axis = np.cross(u, _UP)
-    s = np.linalg.norm(axis, axis=1)
-    angle = np.arctan2(s, u @ _UP)
-    # the estimate's world is turned so that u reads as up: estimate = E ⊗ truth, E taking u onto up
-    return quat.from_rotvec(axis / np.maximum(s, 1e-12)[:, None] * angle[:, None])
+    # the estimate's world is turned so that it reads as up: estimate = E ⊗ truth, E taking it onto up
+    return quat.arc(force, _UP)
 
 
 def remove_acceleration_tilt(rotations: Array, translations: Array, rate_hz: float, metres_per_unit: float, *,

@@ -26,6 +26,7 @@ __all__ = [
     "EULER_ORDERS",
     "INT16_SCALE",
     "angle_between",
+    "arc",
     "conjugate",
     "cross",
     "decode_int16",
@@ -202,6 +203,18 @@ def angle_between(p: ArrayLike, q: ArrayLike) -> Array:
     """Angular distance in radians, in [0, π], between two rotations (sign-agnostic)."""
     d = multiply(conjugate(p), q)
     return 2.0 * np.arctan2(np.linalg.norm(d[..., 1:], axis=-1), np.abs(d[..., 0]))
+
+
+def arc(a: ArrayLike, b: ArrayLike) -> Array:
+    """Shortest rotations (..., 4) taking directions ``a`` onto ``b`` (..., 3), broadcasting; identity where either is
+    zero (or they are opposite: no shortest one)."""
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    a = a / np.maximum(np.linalg.norm(a, axis=-1, keepdims=True), 1e-12)
+    b = b / np.maximum(np.linalg.norm(b, axis=-1, keepdims=True), 1e-12)
+    q = np.concatenate([1.0 + np.sum(a * b, -1, keepdims=True), cross(a, b)], axis=-1)
+    n = np.linalg.norm(q, axis=-1, keepdims=True)
+    return np.where(n > 1e-9, q / np.maximum(n, 1e-12), identity(q.shape[:-1]))
 
 
 def error_angles(q_est: ArrayLike, q_ref: ArrayLike) -> tuple[Array, Array, Array]:
