@@ -317,6 +317,14 @@ def run_clip(path: Path, loss: float, seed: int, workdir: Path) -> dict:
             "travels": travels, "methods": rows, "goals": goals, "goal_met": all(goals.values())}
 
 
+def bench_clips(clips_dir: Path | None, tmp: Path, locomotion: bool = False) -> list[Path]:
+    """The clips the bench runs: the BVH files of ``clips_dir`` (default the shared clips), plus the generated
+    locomotion clips written under ``tmp`` when no folder is given or ``locomotion`` is asked for."""
+    folder = DEFAULT_CLIPS if clips_dir is None else clips_dir
+    generated = write_locomotion(tmp / "locomotion") if clips_dir is None or locomotion else []
+    return sorted(folder.glob("*.bvh")) + generated
+
+
 def load_kernels() -> None:
     """Load the compiled kernels (numba's cache: zero-phase filter, sensors, orientation filter) before the first clip
     is timed: a process start-up cost, not the simulation's."""
@@ -337,17 +345,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     args = ap.parse_args(argv)
-    folder = DEFAULT_CLIPS if args.clips is None else args.clips
-    clips = sorted(folder.glob("*.bvh"))
-    if not clips and args.clips is not None and not args.locomotion:
+    if args.clips is not None and not args.locomotion and not any(args.clips.glob("*.bvh")):
         print(f"no .bvh clips in {args.clips}", file=sys.stderr)
         return 1
     results, skipped = [], []
     load_kernels()
     with tempfile.TemporaryDirectory(prefix="orient2-e2e-") as tmp:
-        if args.clips is None or args.locomotion:
-            clips += write_locomotion(Path(tmp) / "locomotion")
-        for path in clips:
+        for path in bench_clips(args.clips, Path(tmp), args.locomotion):
             if not args.json:
                 print(f"{path.name}: simulating ...", file=sys.stderr, flush=True)
             try:

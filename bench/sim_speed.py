@@ -50,10 +50,9 @@ def measure(clips_dir: Path | None, link_seconds: float = 10.0) -> dict:
 
     rows = []
     with tempfile.TemporaryDirectory(prefix="orient2-simspeed-") as tmp:
-        folder = e2e.DEFAULT_CLIPS if clips_dir is None else clips_dir
-        clips = sorted(folder.glob("*.bvh")) + (e2e.write_locomotion(Path(tmp) / "gen") if clips_dir is None else [])
+        clips = e2e.bench_clips(clips_dir, Path(tmp))
         if not clips:
-            raise SystemExit(f"no .bvh clips in {folder}")
+            raise SystemExit(f"no .bvh clips in {clips_dir}")
         e2e.load_kernels()
         simulate_take(clips[0], Path(tmp) / "warm.o2take", raw=True, overwrite=True)  # imports, caches
         for clip in clips:
